@@ -243,7 +243,7 @@ def test_realtime_plan_is_the_papers() -> None:
     assert offline.id != next(s for s in specs if s.config == base).id
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="the testbed needs root (network namespaces, TUN)")
+@pytest.mark.root(cross=True)
 def test_realtime_runs_go_through_the_store(tmp_path: Path) -> None:
     from npcs.experiments.cli import _run_realtime
     from npcs.experiments.paper import RealtimeScale, realtime_plan

@@ -8,6 +8,7 @@ of its own (``npcs-t<pid>...``), and checks that nothing of it is left behind.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import shutil
@@ -24,23 +25,12 @@ import pytest
 
 from npcs.config import config_to_dict, load_config
 from npcs.testbed.cross import CrossTraffic
-from npcs.testbed.linux import TestbedUnavailable, check_available, in_netns, netns_list
+from npcs.testbed.linux import in_netns, netns_list
 from npcs.testbed.probe import run_probes, summarise
 from npcs.testbed.topology import STATE_ROOT, Testbed, host_addr
 
-
-def _why_not() -> str | None:
-    try:
-        check_available()
-    except TestbedUnavailable as err:
-        return str(err)
-    return None
-
-
-_REASON = _why_not()
-pytestmark = [pytest.mark.root, pytest.mark.skipif(_REASON is not None, reason=f"testbed: {_REASON}")]
-HAVE_CROSS = all(shutil.which(p) for p in ("ITGSend", "ITGRecv", "iperf3"))
-needs_cross = pytest.mark.skipif(not HAVE_CROSS, reason="cross traffic needs d-itg and iperf3")
+pytestmark = pytest.mark.root  # run only when asked for, and skipped with the reason (conftest.py)
+needs_cross = pytest.mark.root(cross=True)
 PREFIX = f"npcs-t{os.getpid() % 100000}"
 
 
@@ -50,7 +40,10 @@ def _can_fifo() -> bool:
     return subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
 
 
-CAN_FIFO = _REASON is None and _can_fifo()
+@functools.cache
+def can_fifo() -> bool:
+    return _can_fifo()
+
 
 # Functional bounds on the emulator's timing [s]. The accuracy targets themselves (mean within
 # 0.3 ms, p99 within 1.5 ms) are speed figures of a shared 2-core VM and are measured by
@@ -130,7 +123,7 @@ def test_topology(testbed: Testbed) -> None:
     assert emu is not None
     st = tb.status()
     assert st["up"]
-    if CAN_FIFO:
+    if can_fifo():
         assert os.sched_getscheduler(emu.pid) == os.SCHED_FIFO
         assert st["emulator"]["priority"].startswith("SCHED_FIFO")
     else:  # the fallback, where real-time scheduling is not allowed
@@ -364,4 +357,4 @@ def test_short_testbed_run() -> None:
         assert m[f"{direction}_delay_mean_s"] == pytest.approx(0.125, abs=5e-3)  # as the nodes measured it
         assert m[f"cross_{direction}_bps"] > 0.3 * 5e6
     assert m["testbed"]["cross"]["offered_bps"] == pytest.approx(5e6)
-    assert m["testbed"]["emulator_priority"].startswith("SCHED_FIFO" if CAN_FIFO else "")
+    assert m["testbed"]["emulator_priority"].startswith("SCHED_FIFO" if can_fifo() else "")
