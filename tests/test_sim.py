@@ -168,6 +168,8 @@ ENGINE_CASES = st.fixed_dictionaries(
 def test_compiled_engine_equals_object_engine(case: dict[str, object]) -> None:
     overrides = ["sim.duration_s=8", "sim.eval_start_s=1"]
     for k, v in case.items():
+        if k.endswith("loss.rate") and case[k.replace("rate", "kind")] == "none":
+            continue  # a rate without a loss kind is refused
         if v is None:
             overrides.append(f"{k}=null")
         elif isinstance(v, bool):

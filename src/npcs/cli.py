@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import select
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -15,7 +17,7 @@ from typing import Any, NoReturn
 
 from .errors import UsageError
 
-__all__ = ["main", "UsageError"]
+__all__ = ["main", "UsageError", "ensure_out_dir"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -36,12 +38,50 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def _load(args: argparse.Namespace) -> Any:
-    from .config import load_config
+    from .config import ConfigError, load_config
 
-    return load_config(args.config, args.overrides)
+    overrides = list(args.overrides)
+    duration = getattr(args, "duration", None)
+    if duration is not None:
+        overrides.append(f"sim.duration_s={duration!r}")
+    config = args.config
+    if config is not None and not config.exists():
+        try:
+            number = float(str(config))
+        except ValueError:
+            pass
+        else:  # `npcs simulate 10`: a duration meant, a config file read
+            raise ConfigError(
+                f"config file not found: {config} (for a {number:g} s run: --duration {config})"
+            )
+    return load_config(config, overrides)
 
 
-def _print_summary(metrics: dict[str, Any], stream: Any = sys.stdout) -> None:
+def ensure_out_dir(path: Path | None, option: str = "--out") -> None:
+    """Make the output directory now, so a run never ends unable to write what it computed."""
+    if path is None:
+        return
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".npcs-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise UsageError(f"{option} {path}: cannot write there: {err.strerror or err}") from None
+
+
+def _count(delivered: Any, sent: Any) -> str:
+    """Packets in words: 'N/M delivered', or what one end alone knows."""
+    if delivered is None and sent is None:
+        return "not counted"
+    if delivered is None:
+        return f"{sent} sent (the receiver counts the deliveries)"
+    if sent is None:
+        return f"{delivered} received (the sender counts what it sent)"
+    return f"{delivered}/{sent} delivered"
+
+
+def _print_summary(metrics: dict[str, Any], stream: Any = None) -> None:
     def f(v: Any, fmt: str) -> str:
         return "n/a" if v is None else format(v, fmt)
 
@@ -50,12 +90,12 @@ def _print_summary(metrics: dict[str, Any], stream: Any = sys.stdout) -> None:
         + ("   DIVERGED" if metrics.get("diverged") else ""),
         f"max |x1 - x1_ideal|      {f(metrics.get('max_abs_error_m'), '.4g')} m",
         f"mean RTT                 {f(metrics.get('mean_rtt_s'), '.4f')} s",
-        f"state packets            {metrics.get('state_packets_delivered')}/{metrics.get('state_packets_sent')} delivered",
-        f"control packets          {metrics.get('control_packets_delivered')}/{metrics.get('control_packets_sent')} delivered",
+        f"state packets            {_count(metrics.get('state_packets_delivered'), metrics.get('state_packets_sent'))}",
+        f"control packets          {_count(metrics.get('control_packets_delivered'), metrics.get('control_packets_sent'))}",
         f"controller bandwidth     {f(metrics.get('controller_bytes_per_s'), '.0f')} B/s",
         f"simulated / wall time    {f(metrics.get('sim_time_s'), '.2f')} s / {f(metrics.get('wall_time_s'), '.3f')} s",
     ]
-    print("\n".join(lines), file=stream)
+    print("\n".join(lines), file=stream or sys.stdout)
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -63,6 +103,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .sim.store import json_ready, write_run
 
     cfg = _load(args)
+    ensure_out_dir(args.out)
     result = simulate(cfg)
     if args.out is not None:
         write_run(result, args.out)
@@ -88,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="run one offline discrete-event simulation")
     _add_config_args(p)
+    p.add_argument("--duration", type=float, metavar="S", help="simulate this long (sets sim.duration_s)")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--out", type=Path, help="write config, metrics and the per-tick trace here")
     p.set_defaults(func=cmd_simulate)
@@ -121,7 +163,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        if not _stdout_closed():
+            print(f"npcs {args.command}: error: Broken pipe", file=sys.stderr)
+            return 2
+        # `npcs simulate | head -1`: the reader has what it wanted; exit as a tool killed by
+        # SIGPIPE does, without a message (and without Python's at its final flush)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + 13
     except (ConfigError, TraceError, UsageError) as err:
         print(f"npcs {args.command}: error: {err}", file=sys.stderr)
         return 2
@@ -132,6 +184,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"npcs {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _stdout_closed() -> bool:
+    """Whether standard output is a pipe whose reader has gone."""
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & select.POLLERR for _, ev in poll.poll(0))
+    except (OSError, ValueError):
+        return False
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -7,8 +7,11 @@ with independent phases, and no loss.
 
 from __future__ import annotations
 
+import difflib
 import json
 import tomllib
+import types
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -58,6 +61,25 @@ class ConfigError(ValueError):
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class _KeyError(ValueError):
+    """A model-level check that blames one of the model's own keys (``field``)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def _unused_keys(model: BaseModel, used: set[str], what: str, hint: str = "") -> None:
+    """Refuse a key that differs from its default but that ``what`` does not use: it would be
+    accepted and change nothing."""
+    for name, info in type(model).model_fields.items():
+        if name in used:
+            continue
+        value = getattr(model, name)
+        if value != info.default:
+            raise _KeyError(name, f"set to {value!r}, but {what} does not use it{hint}")
 
 
 class SimConfig(_Model):
@@ -246,6 +268,15 @@ class LossConfig(_Model):
     """Gilbert-Elliott: mean number of packets in a loss burst (the bad state's mean stay)."""
     seed: Annotated[int, Field(ge=0, lt=2**63)] | None = None
 
+    @model_validator(mode="after")
+    def _keys_of_kind(self) -> LossConfig:
+        used = {"none": {"kind"}, "bernoulli": {"kind", "rate", "seed"}}.get(
+            self.kind, {"kind", "rate", "mean_burst", "seed"}
+        )
+        hint = "; set the loss kind as well (bernoulli or gilbert)" if self.kind == "none" else ""
+        _unused_keys(self, used, f"loss kind {self.kind!r}", hint)
+        return self
+
 
 class ChannelConfig(_Model):
     delay: DelayConfig = DelayConfig()
@@ -384,30 +415,103 @@ class Config(_Model):
 # --------------------------------------------------------------------------- loading
 
 
-def _format_error(err: ValidationError, prefix: str = "") -> str:
+def _submodel(annotation: Any) -> type[BaseModel] | None:
+    """The pydantic model a field holds (through ``X | None``), or None for a plain value."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        for arg in typing.get_args(annotation):
+            found = _submodel(arg)
+            if found is not None:
+                return found
+    return None
+
+
+def _model_at(root: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:
+    model: type[BaseModel] | None = root
+    for part in loc:
+        if model is None or not isinstance(part, str) or part not in model.model_fields:
+            return None
+        model = _submodel(model.model_fields[part].annotation)
+    return model
+
+
+def _all_keys(model: type[BaseModel], prefix: str = "") -> list[str]:
+    out: list[str] = []
+    for name, info in model.model_fields.items():
+        out.append(prefix + name)
+        sub = _submodel(info.annotation)
+        if sub is not None:
+            out.extend(_all_keys(sub, f"{prefix}{name}."))
+    return out
+
+
+def did_you_mean(loc: tuple[Any, ...], root: type[BaseModel] | None = None) -> str | None:
+    """The known key closest to the unknown key ``loc`` (dotted, in full), or None.
+
+    A close name in the same section first (``controller.delay_margn``), else a key of that
+    name anywhere (``sim.delay_margin`` -> ``controller.delay_margin``).
+    """
+    root = Config if root is None else root
+    name = str(loc[-1])
+    parent = _model_at(root, loc[:-1])
+    prefix = "".join(f"{p}." for p in loc[:-1])
+    if parent is not None:
+        close = difflib.get_close_matches(name, list(parent.model_fields), n=1, cutoff=0.6)
+        if close:
+            return prefix + close[0]
+    everywhere = _all_keys(root)
+    by_leaf: dict[str, list[str]] = {}
+    for key in everywhere:
+        by_leaf.setdefault(key.rsplit(".", 1)[-1], []).append(key)
+    close = difflib.get_close_matches(name, list(by_leaf), n=1, cutoff=0.75)
+    if close:
+        return min(by_leaf[close[0]], key=lambda k: (k.count("."), k))
+    return None
+
+
+def _format_error(
+    err: ValidationError, prefix: str = "", *, root: type[BaseModel] | None = None, source: Any = None
+) -> str:
+    """One line for the first problem: the dotted key, what is wrong, the value given.
+
+    ``source(loc)`` may name where the key came from (a TOML file); it is put first.
+    """
     e = err.errors()[0]
-    loc = ".".join(str(p) for p in e["loc"])
-    key = f"{prefix}{loc}" if loc else prefix.rstrip(".") or "config"
+    loc = tuple(e["loc"])
     msg = e["msg"]
-    if e["type"] == "extra_forbidden":
-        msg = "unknown key"
-    if msg.startswith("Value error, "):
-        msg = msg[len("Value error, ") :]
     inp = e.get("input")
+    blamed = (e.get("ctx") or {}).get("error")
+    if isinstance(blamed, _KeyError):
+        loc = (*loc, blamed.field)
+        msg = str(blamed)
+    elif msg.startswith("Value error, "):
+        msg = msg[len("Value error, ") :]
+    dotted = ".".join(str(p) for p in loc)
+    key = f"{prefix}{dotted}" if dotted else prefix.rstrip(".") or "config"
+    where = source(loc) if source is not None else None
+    if e["type"] == "extra_forbidden":
+        kind = "key"
+        if isinstance(inp, dict):
+            kind = "table" if where else "section"
+        msg = f"unknown {kind}"
+        guess = did_you_mean(loc, root)
+        if guess is not None:
+            msg += f" (did you mean {prefix}{guess}?)"
     shown = ""
     if e["type"] not in ("extra_forbidden", "missing") and not isinstance(inp, dict):
         shown = f" (got {inp!r})"
     more = len(err.errors()) - 1
     tail = f"; and {more} more problem{'s' if more > 1 else ''}" if more else ""
-    return f"{key}: {msg}{shown}{tail}"
+    return f"{where + ': ' if where else ''}{key}: {msg}{shown}{tail}"
 
 
-def build_config(data: dict[str, Any]) -> Config:
+def build_config(data: dict[str, Any], *, source: Any = None) -> Config:
     """Validate a nested dict into a :class:`Config`; raise :class:`ConfigError` on any problem."""
     try:
         return Config.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_error(err)) from None
+        raise ConfigError(_format_error(err, source=source)) from None
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -469,9 +573,27 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             d = data.get("testbed", {}).get(ch, {}).get("delay", {})
             if isinstance(d, dict) and isinstance(d.get("path"), str) and not Path(d["path"]).is_absolute():
                 d["path"] = str(base / d["path"])
+    from_file = json.loads(json.dumps(data, default=str))
+    set_keys = [parse_override(o)[0] for o in overrides or []]
+
+    def source(loc: tuple[Any, ...]) -> str | None:
+        """The file, when the blamed key is in it and no --set replaced it."""
+        if path is None or not loc:
+            return None
+        for keys in set_keys:
+            n = min(len(keys), len(loc))
+            if list(loc[:n]) == keys[:n]:
+                return None
+        node: Any = from_file
+        for part in loc:
+            if not isinstance(node, dict) or part not in node:
+                return None
+            node = node[part]
+        return str(path)
+
     if overrides:
         data = apply_overrides(data, overrides)
-    return build_config(data)
+    return build_config(data, source=source)
 
 
 def config_to_dict(cfg: Config) -> dict[str, Any]:

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ..cli import ensure_out_dir
 from ..config import ConfigError, load_config, parse_override
 
 __all__ = ["register"]
@@ -94,6 +95,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             RT_QUICK if args.quick else RT_FULL, config_path=args.config, overrides=args.overrides
         )
     out: Path = args.out
+    ensure_out_dir(out)
     store = ResultStore(out)
     form = "quick" if args.quick else "full"
     print(f"npcs reproduce ({form}): {len(specs)} runs over {scale.seeds} seeds into {out}/", file=sys.stderr)
@@ -134,7 +136,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     claims, _ = build_report(out, command=command, meta=meta, amplitude=base_cfg.reference.amplitude_m)
     print(summary.line(), file=sys.stderr)
     _print_claims(claims)
-    print(f"report: {out / 'report.html'}  ({out / 'report.md'}, figures, {out / 'results.parquet'})")
+    _print_report_paths(out)
     return 1 if summary.failed else 0
 
 
@@ -172,10 +174,17 @@ def _run_realtime(specs: list[Any], store: Any, *, progress: bool | None) -> Any
             tb.down()
 
 
-def _print_claims(claims: list[Any]) -> None:
-    width = max(len(c.key) for c in claims)
+def _print_claims(claims: list[Any], width: int = 110) -> None:
+    import textwrap
+
+    key_width = max(len(c.key) for c in claims)
     for c in claims:
-        print(f"  {c.key:<{width}}  {c.verdict:<15} {c.evidence[:110]}")
+        evidence = textwrap.shorten(c.evidence, width, placeholder=" …")
+        print(f"  {c.key:<{key_width}}  {c.verdict:<15} {evidence}")
+
+
+def _print_report_paths(out: Path) -> None:
+    print(f"report: {out / 'report.html'}  ({out / 'report.md'}, figures, {out / 'results.parquet'})")
 
 
 def _parse_grid(items: list[str]) -> list[tuple[str, list[Any]]]:
@@ -243,6 +252,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             }
             specs.append(RunSpec("sweep", ",".join(keys), value, seed, cfg, columns=cols))
     out: Path = args.out
+    ensure_out_dir(out)
     store = ResultStore(out)
     print(
         f"npcs sweep: {len(specs)} runs ({len(specs) // args.seeds} points x {args.seeds} seeds) into {out}/",
@@ -259,6 +269,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     table = sweep_report(out)
     print(summary.line(), file=sys.stderr)
     print(table)
+    _print_report_paths(out)
     return 1 if summary.failed else 0
 
 
@@ -274,13 +285,15 @@ def cmd_plot(args: argparse.Namespace) -> int:
         from ..report.sweep import sweep_report
 
         print(sweep_report(out))
+        _print_report_paths(out)
     else:
         shown = {k: str(v) for k, v in meta.items() if k in ("form", "seeds", "runs")}
         claims, drawn = build_report(
             out, command=meta.get("command"), meta=shown, amplitude=float(meta.get("amplitude", 0.1))
         )
         _print_claims(claims)
-        print(f"redrew {len(drawn)} figures and {out / 'report.html'}")
+        print(f"redrew {len(drawn)} figures")
+        _print_report_paths(out)
     return 0
 
 

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..cli import UsageError, _add_config_args
+from ..cli import UsageError, _add_config_args, ensure_out_dir
 
 __all__ = ["register"]
 
@@ -168,11 +168,7 @@ class _LiveLine:
 def _print_realtime_summary(metrics: dict[str, Any]) -> None:
     from ..cli import _print_summary
 
-    shown = dict(metrics)
-    for key in ("state_packets_delivered", "control_packets_sent"):
-        if shown.get(key) is None:
-            shown[key] = "n/a"  # a standalone plant does not know what the controller got
-    _print_summary(shown)
+    _print_summary(metrics)  # a standalone plant counts what it sent and what it got
 
     def ms(v: Any) -> str:
         return "n/a" if v is None else f"{v * 1e3:.3f}"
@@ -253,6 +249,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
 
     cfg = _config(args)
     key = _key(args)
+    ensure_out_dir(args.out)
     session = _session(args.session) or new_session_id()
     family, dest = resolve(args.controller, option="--controller")
     sock = open_socket(args.listen)
@@ -359,9 +356,31 @@ def cmd_controller(args: argparse.Namespace) -> int:
 
             print(json.dumps(json_ready(summary)))
         else:
-            for k, v in summary.items():
-                print(f"{k:<24} {v}")
+            print(format_controller_summary(summary))
     return 0
+
+
+def format_controller_summary(summary: dict[str, Any]) -> str:
+    """A standalone controller's statistics in words (``--json`` gives them as data)."""
+
+    def ms(v: Any) -> str:
+        return "n/a" if v is None else f"{v * 1e3:.3f}"
+
+    rejected = {k: v for k, v in summary.get("packets_rejected", {}).items() if v}
+    lines = [
+        f"state packets            {summary['state_packets_valid']} valid received",
+        f"control packets          {summary['control_packets_sent']} sent, {summary['control_bytes']} bytes"
+        + (f", {summary['send_errors']} send errors" if summary.get("send_errors") else ""),
+        f"compute time p50/p99/max {ms(summary.get('compute_time_p50_s'))} / "
+        f"{ms(summary.get('compute_time_p99_s'))} / {ms(summary.get('compute_time_max_s'))} ms",
+        f"sessions                 {summary.get('sessions', 0)}",
+        f"old states unanswered   {summary.get('old_states', 0)}",
+        f"horizon overruns         {summary.get('horizon_overruns', 0)}",
+        "rejected                 " + (", ".join(f"{k} {v}" for k, v in rejected.items()) or "none"),
+    ]
+    if summary.get("log_overflow"):
+        lines.append(f"log overflow             {summary['log_overflow']} rows not kept")
+    return "\n".join(lines)
 
 
 def _announce(run: Any) -> None:
@@ -383,6 +402,7 @@ def cmd_realtime(args: argparse.Namespace) -> int:
 
     cfg = _config(args)
     key = _key(args, required=False)
+    ensure_out_dir(args.out)
     live = _LiveLine(not args.quiet)
     run = LoopbackRun(
         cfg,
