@@ -210,9 +210,11 @@ def test_torque_limits_within_and_past_the_payload_rating() -> None:
     for k in range(20):
         arm.step(k, np.array([0.0, 0.0, arm.shared.ur.brake_decel_mps2 * 2.5]))
     assert arm.torque_limited_steps == 0
-    # 30 kg is past what the joints can hold: the saturation is counted, and the servo's
-    # commanded velocity is pulled back to within the windup bound of the actual one each tick
-    arm = make_arm("plant.ur.payload_kg=30")
+    # past what the joints can hold (the config refuses a payload over the rating, so the joints
+    # are weakened instead): the saturation is counted, and the servo's commanded velocity is
+    # pulled back to within the windup bound of the actual one each tick
+    arm = make_arm("plant.ur.payload_kg=5")
+    arm.shared.torque_limit = arm.shared.torque_limit / 6.0
     u = np.array([0.0, 0.0, 3.0])
     for k in range(15):
         arm.step(k, u)

@@ -23,7 +23,7 @@ from npcs.plants.rtde import (
     rotvec_to_matrix,
 )
 from npcs.plants.ur import make_path_reference, start_configuration
-from npcs.plants.ur5_model import TOOL_DOWN, forward_kinematics, geometric_jacobian
+from npcs.plants.ur5_model import TOOL_DOWN, DHKinematics, forward_kinematics, geometric_jacobian
 from npcs.sim.offline import simulate
 
 DT = 0.008
@@ -235,7 +235,7 @@ def test_tcp_off_the_flange_uses_the_jacobian_of_that_point() -> None:
         t = forward_kinematics(qq)
         return t[:3, 3] + t[:3, :3] @ offset
 
-    jac = RTDEPlant._jacobian(q, tcp(q))
+    jac = DHKinematics().point_jacobian(q, tcp(q))
     eps = 1e-7
     for j in range(6):
         dq = np.zeros(6)

@@ -99,8 +99,24 @@ Vector6 = tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat,
 _TWO_PI = 6.283185307179586
 
 
+URModelName = Literal["ur3", "ur5", "ur10", "ur3e", "ur5e", "ur10e", "ur16e"]
+
+_UR_MODEL_DEFAULTS = {
+    # URConfig key: the model's data (npcs.ur_models) it defaults to
+    "workspace_lower_m": "workspace_lower",
+    "workspace_upper_m": "workspace_upper",
+    "reach_m": "reach_limit",
+    "joint_speed_rad_s": "joint_speed",
+    "tcp_speed_mps": "tcp_speed",
+}
+
+
 class URConfig(_Model):
-    """The UR5 arm (``plant.kind`` 'ur5' in MuJoCo, 'ur5_rtde' a real robot through ur_rtde).
+    """The UR arm (``plant.kind`` 'ur5' in MuJoCo, 'ur5_rtde' a real robot through ur_rtde).
+
+    ``model`` picks the arm (UR's published DH parameters, masses and limits, from the
+    package's data file); the workspace, reach, joint speeds and TCP speed default to that
+    model's, and what is given may not exceed its data sheet.
 
     The on-site servo integrates the commanded Cartesian acceleration into a commanded TCP
     velocity, tracks it through the inverse of the arm's Jacobian with computed torque, and
@@ -109,6 +125,8 @@ class URConfig(_Model):
     exceeds a speed limit, is refused and counted, and the arm brakes instead.
     """
 
+    model: URModelName = "ur5"
+    """The arm: 'ur3', 'ur5', 'ur10' (CB3 series), 'ur3e', 'ur5e', 'ur10e', 'ur16e' (e-Series)."""
     substeps: Annotated[int, Field(ge=1, le=64)] = 4
     """MuJoCo steps per plant tick; the servo runs at every step (4: 2 ms at T = 8 ms)."""
     velocity_gain_per_s: PositiveFloat = 40.0
@@ -120,17 +138,18 @@ class URConfig(_Model):
     armature_kgm2: NonNegFloat = 0.05
     """Reflected rotor inertia per joint [kg m^2] (modelled)."""
     payload_kg: NonNegFloat = 0.0
-    """Mass at the flange [kg] (modelled)."""
+    """Mass at the flange [kg] (modelled); at most the model's rated payload."""
     workspace_lower_m: Vector3 = (-0.70, -0.40, 0.10)
-    """Lower corner of the TCP box, base frame [m]."""
+    """Lower corner of the TCP box, base frame [m] (default: the model's)."""
     workspace_upper_m: Vector3 = (-0.20, 0.20, 0.65)
-    """Upper corner of the TCP box, base frame [m]."""
+    """Upper corner of the TCP box, base frame [m] (default: the model's)."""
     reach_m: PositiveFloat = 0.80
-    """Largest TCP distance from the shoulder joint [m] (the UR5 reaches 0.85 m)."""
+    """Largest TCP distance from the shoulder joint [m] (default: the model's; the UR5 reaches 0.85 m)."""
     joint_lower_rad: Vector6 = (-_TWO_PI,) * 6
     joint_upper_rad: Vector6 = (_TWO_PI,) * 6
-    joint_speed_rad_s: PositiveFloat = 3.141592653589793
-    """Joint speed limit [rad/s] (UR5: 180 deg/s)."""
+    joint_speed_rad_s: Vector6 = (3.141592653589793,) * 6
+    """Joint speed limits [rad/s], one number for all or one per joint (default: the model's
+    data sheet; UR5: 180 deg/s)."""
     tcp_speed_mps: PositiveFloat = 0.5
     """TCP speed limit [m/s]."""
     brake_decel_mps2: PositiveFloat = 2.0
@@ -148,12 +167,39 @@ class URConfig(_Model):
     """Joint angles the start configuration is solved from (picks the IK branch) [rad]."""
     host: str | None = None
     """'ur5_rtde': the robot's address."""
+    calibration: Path | None = None
+    """'ur5_rtde': the robot's kinematics YAML from ur_calibration; the adapter's Jacobian then
+    uses the measured kinematics instead of the nominal DH table (centimetres off a real arm)."""
     watchdog_hz: PositiveFloat = 25.0
     """'ur5_rtde': the RTDE watchdog stops the robot when no kick came for 1/watchdog_hz."""
-    rtde_frequency_hz: PositiveFloat = 125.0
-    """'ur5_rtde': RTDE rate (CB3: 125 Hz)."""
+    rtde_frequency_hz: PositiveFloat | None = None
+    """'ur5_rtde': RTDE rate; None: 1 / sim.time_step_s. CB3 controllers run at most 125 Hz,
+    e-Series at most 500 Hz (sim.time_step_s = 0.002)."""
     start_tolerance_m: PositiveFloat = 0.005
     """'ur5_rtde': the robot must stand this close to the start point before a run."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _model_defaults(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        from .ur_models import ur_model_data
+
+        name = data.get("model", "ur5")
+        if not isinstance(name, str) or name not in typing.get_args(URModelName):
+            return data  # the field's own check names it
+        model = ur_model_data(name)
+        out = dict(data)
+        for key, attr in _UR_MODEL_DEFAULTS.items():
+            if key not in out:
+                out[key] = getattr(model, attr)
+        for key in ("joint_lower_rad", "joint_upper_rad"):
+            if key not in out:
+                out[key] = (model.joint_range[key == "joint_upper_rad"],) * 6
+        speed = out.get("joint_speed_rad_s")
+        if isinstance(speed, (int, float)) and not isinstance(speed, bool):
+            out["joint_speed_rad_s"] = (speed,) * 6
+        return out
 
     @model_validator(mode="after")
     def _ordered(self) -> URConfig:
@@ -163,6 +209,37 @@ class URConfig(_Model):
         ):
             if any(a >= b for a, b in zip(lo, hi, strict=True)):
                 raise ValueError(f"{name} lower bounds must be below the upper bounds")
+        from .ur_models import ur_model_data
+
+        model = ur_model_data(self.model)
+        if any(v <= 0 for v in self.joint_speed_rad_s):
+            raise _KeyError("joint_speed_rad_s", f"must be positive (got {self.joint_speed_rad_s})")
+        fast = [
+            i
+            for i, (v, m) in enumerate(zip(self.joint_speed_rad_s, model.joint_speed, strict=True))
+            if v > m + 1e-12
+        ]
+        if fast:
+            i = fast[0]
+            raise _KeyError(
+                "joint_speed_rad_s",
+                f"joint {i + 1} at {self.joint_speed_rad_s[i]:g} rad/s exceeds the {self.model}'s {model.joint_speed[i]:.4g} rad/s",
+            )
+        if self.payload_kg > model.payload:
+            raise _KeyError(
+                "payload_kg", f"{self.payload_kg:g} kg exceeds the {self.model}'s rated {model.payload:g} kg"
+            )
+        if self.reach_m > model.reach:
+            raise _KeyError(
+                "reach_m", f"{self.reach_m:g} m exceeds the {self.model}'s reach of {model.reach:g} m"
+            )
+        if self.rtde_frequency_hz is not None and self.rtde_frequency_hz > model.rtde_hz:
+            raise _KeyError(
+                "rtde_frequency_hz",
+                f"{self.rtde_frequency_hz:g} Hz exceeds the {self.model}'s {model.series} controller ({model.rtde_hz:g} Hz)",
+            )
+        if self.calibration is not None and not Path(self.calibration).is_file():
+            raise _KeyError("calibration", f"file not found: {self.calibration}")
         return self
 
 
@@ -392,6 +469,24 @@ class Config(_Model):
     realtime: RealtimeConfig = RealtimeConfig()
     testbed: TestbedConfig = TestbedConfig()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _path_of_the_arm(cls, data: Any) -> Any:
+        """On an arm, the reference's centre and amplitude default to the model's (in front of
+        it, inside its workspace)."""
+        plant = data.get("plant") if isinstance(data, dict) else None
+        if not isinstance(plant, dict) or plant.get("kind") not in ("ur5", "ur5_rtde"):
+            return data
+        ur = plant.get("ur")
+        name = ur.get("model") if isinstance(ur, dict) else None
+        ref = data.get("reference", {})
+        from .ur_models import UR_MODEL_NAMES, ur_model_data
+
+        if name not in UR_MODEL_NAMES or not isinstance(ref, dict):
+            return data
+        model = ur_model_data(name)
+        return {**data, "reference": {"centre_m": model.centre, "amplitude_m": model.amplitude, **ref}}
+
     @field_validator("sim")
     @classmethod
     def _eval_inside(cls, v: SimConfig) -> SimConfig:
@@ -573,6 +668,10 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             d = data.get("testbed", {}).get(ch, {}).get("delay", {})
             if isinstance(d, dict) and isinstance(d.get("path"), str) and not Path(d["path"]).is_absolute():
                 d["path"] = str(base / d["path"])
+        ur = data.get("plant", {}).get("ur", {})
+        cal = ur.get("calibration") if isinstance(ur, dict) else None
+        if isinstance(cal, str) and not Path(cal).is_absolute():
+            ur["calibration"] = str(base / cal)
     from_file = json.loads(json.dumps(data, default=str))
     set_keys = [parse_override(o)[0] for o in overrides or []]
 

@@ -43,11 +43,14 @@ from .ur5_model import (
     REFUSE_WORKSPACE,
     TOOL_DOWN,
     VELOCITY_WINDUP_MPS,
+    CalibrationError,
+    DHKinematics,
+    Kinematics,
     URLimits,
-    forward_kinematics,
-    geometric_jacobian,
+    load_calibration,
     rotation_error,
     rotation_vector,
+    ur_model,
 )
 
 __all__ = [
@@ -57,6 +60,8 @@ __all__ = [
     "SimulatedUR",
     "connect_rtde",
     "make_rtde_plants",
+    "robot_kinematics",
+    "rtde_frequency",
     "rotvec_to_matrix",
     "matrix_to_rotvec",
     "main",
@@ -128,6 +133,35 @@ def matrix_to_rotvec(rot: FloatArray) -> FloatArray:
 # --------------------------------------------------------------------------- the adapter
 
 
+def robot_kinematics(cfg: Config) -> Kinematics:
+    """The arm's kinematics: its ur_calibration file when ``plant.ur.calibration`` names one,
+    else the nominal DH table of ``plant.ur.model``."""
+    ur = cfg.plant.ur
+    if ur.calibration is None:
+        return DHKinematics(ur_model(ur.model))
+    try:
+        return load_calibration(ur.calibration)
+    except CalibrationError as err:
+        raise ConfigError(f"plant.ur.calibration: {err}") from None
+
+
+def rtde_frequency(cfg: Config) -> float:
+    """The RTDE rate of a run [Hz]: ``plant.ur.rtde_frequency_hz``, else one per tick; it must
+    match the tick and the controller (CB3 125 Hz, e-Series 500 Hz at most)."""
+    ur = cfg.plant.ur
+    dt = cfg.sim.time_step_s
+    hz = ur.rtde_frequency_hz if ur.rtde_frequency_hz is not None else 1.0 / dt
+    if abs(hz * dt - 1.0) > 1e-6:
+        raise ConfigError(f"plant.ur.rtde_frequency_hz: {hz:g} Hz does not match sim.time_step_s = {dt} s")
+    model = ur_model(ur.model)
+    if hz > model.rtde_hz * (1 + 1e-9):
+        raise ConfigError(
+            f"sim.time_step_s: {dt} s asks RTDE for {hz:g} Hz; the {ur.model}'s {model.series} controller "
+            f"runs at most {model.rtde_hz:g} Hz"
+        )
+    return hz
+
+
 class RTDEPlant(Plant):
     """A UR arm behind the plant interface; three Cartesian axes x, y, z of the TCP.
 
@@ -154,6 +188,7 @@ class RTDEPlant(Plant):
         self.ur = cfg.plant.ur
         self.time_step = cfg.sim.time_step_s
         self.limits = URLimits(self.ur, self.time_step)
+        self.kinematics = robot_kinematics(cfg)
         self.start = np.asarray(start, dtype=float)
         self.robot: URRobot | None = None
         self.rotation_hold = TOOL_DOWN.copy()
@@ -324,14 +359,10 @@ class RTDEPlant(Plant):
         self._reading = reading
         return reading
 
-    @staticmethod
-    def _jacobian(q: FloatArray, p_tcp: FloatArray) -> FloatArray:
-        """Jacobian of the TCP point from the DH model; the TCP may sit off the flange."""
-        jac = geometric_jacobian(q)
-        r = p_tcp - forward_kinematics(q)[:3, 3]
-        skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
-        jac[:3] -= skew @ jac[3:]
-        return jac
+    def _jacobian(self, q: FloatArray, p_tcp: FloatArray) -> FloatArray:
+        """Jacobian of the TCP point from the arm's kinematics (calibrated, else nominal DH);
+        the TCP may sit off the flange."""
+        return self.kinematics.point_jacobian(q, p_tcp)
 
 
 # --------------------------------------------------------------------------- robots
@@ -513,11 +544,8 @@ def make_rtde_plants(
     from .ur import make_ur_plants, start_configuration
 
     ur = cfg.plant.ur
-    dt = cfg.sim.time_step_s
-    if abs(ur.rtde_frequency_hz * dt - 1.0) > 1e-6:
-        raise ConfigError(
-            f"plant.ur.rtde_frequency_hz: {ur.rtde_frequency_hz} Hz does not match sim.time_step_s = {dt} s"
-        )
+    hz = rtde_frequency(cfg)
+    robot_kinematics(cfg)  # a bad calibration file fails now, before any connection
     sim_cfg = cfg.model_copy(update={"plant": cfg.plant.model_copy(update={"kind": "ur5"})})
     _, ideal, reference = make_ur_plants(sim_cfg, n_ticks)
     start, _ = start_configuration(sim_cfg, reference)
@@ -533,7 +561,7 @@ def make_rtde_plants(
         else:
 
             def connect() -> URRobot:
-                return connect_rtde(host, ur.rtde_frequency_hz)
+                return connect_rtde(host, hz)
 
     return RTDEPlant(connect, cfg, start), ideal, reference
 
@@ -566,7 +594,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         host = cfg.plant.ur.host
         if host is None:
             raise ConfigError("plant.ur.host: give the robot's address (--host)")
-        robot: Any = SimulatedUR(cfg) if host == "sim" else connect_rtde(host, cfg.plant.ur.rtde_frequency_hz)
+        robot: Any = SimulatedUR(cfg) if host == "sim" else connect_rtde(host, rtde_frequency(cfg))
         pose = np.asarray(robot.getActualTCPPose(), dtype=float)
         dist = float(np.linalg.norm(pose[:3] - start))
         print(
@@ -574,9 +602,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         print(f"start point {np.round(start, 4).tolist()} m, distance {dist:.4f} m")
         q = np.asarray(robot.getActualQ(), dtype=float)
-        flange = forward_kinematics(q)[:3, 3]
+        flange = robot_kinematics(cfg).flange(q)[:3, 3]
+        which = "calibrated" if cfg.plant.ur.calibration is not None else "nominal"
         print(
-            f"UR5 model at the reported joints: flange {np.round(flange, 4).tolist()} m, "
+            f"{cfg.plant.ur.model.upper()} {which} kinematics at the reported joints: flange {np.round(flange, 4).tolist()} m, "
             f"{float(np.linalg.norm(flange - pose[:3])):.4f} m from the reported TCP "
             "(about 0 with the TCP at the flange: the base frames agree)"
         )

@@ -1,4 +1,4 @@
-"""The UR5 arm in MuJoCo, driven by Cartesian accelerations in x, y and z.
+"""A UR arm (``plant.ur.model``, default the UR5) in MuJoCo, driven by Cartesian accelerations in x, y and z.
 
 The plant side, as on the real robot, runs its own servo at every MuJoCo step inside a tick:
 
@@ -42,13 +42,13 @@ from .ur5_model import (
     REFUSE_SPEED,
     REFUSE_WORKSPACE,
     TOOL_DOWN,
-    TORQUE_LIMIT,
     VELOCITY_WINDUP_MPS,
     URLimits,
     rotation_error,
     solve_ik,
     solve_linear,
-    ur5_mjcf,
+    ur_mjcf,
+    ur_model,
 )
 
 __all__ = [
@@ -70,15 +70,16 @@ def _model_from_xml(xml: str) -> mujoco.MjModel:
 
 
 def build_model(ur: URConfig, time_step: float) -> mujoco.MjModel:
-    """The compiled UR5 model with ``ur.substeps`` MuJoCo steps per tick of ``time_step`` [s].
+    """The compiled arm (``ur.model``) with ``ur.substeps`` MuJoCo steps per tick of ``time_step`` [s].
 
     The model is read-only and shared: each plant owns its ``MjData``.
     """
-    xml = ur5_mjcf(
+    xml = ur_mjcf(
         timestep=time_step / ur.substeps,
         joint_damping=ur.joint_damping_nms,
         armature=ur.armature_kgm2,
         payload_kg=ur.payload_kg,
+        model=ur_model(ur.model),
     )
     return _model_from_xml(xml)
 
@@ -125,11 +126,11 @@ class URShared:
         self.time_step = float(time_step)
         self.limits = URLimits(ur, time_step)
         self.rotation = TOOL_DOWN.copy()
-        self.torque_limit = TORQUE_LIMIT.copy()
+        self.torque_limit = ur_model(ur.model).torque_limit.copy()
 
 
 class URArm(Plant):
-    """A UR5 in MuJoCo behind the plant interface: three Cartesian axes x, y, z.
+    """A UR arm in MuJoCo behind the plant interface: three Cartesian axes x, y, z.
 
     ``state`` and ``measure(k)`` give, per axis, TCP position [m] and velocity [m/s] in the
     base frame (shape (3, 2)); ``step(k, u)`` holds the commanded TCP acceleration ``u``
@@ -412,7 +413,7 @@ def start_configuration(cfg: Config, reference: Reference) -> tuple[FloatArray, 
             "(move the centre, shrink reference.amplitude_m or widen the workspace)"
         )
     try:
-        q0 = solve_ik(p0, TOOL_DOWN, seed=np.asarray(ur.ik_seed_rad, dtype=float))
+        q0 = solve_ik(p0, TOOL_DOWN, seed=np.asarray(ur.ik_seed_rad, dtype=float), model=ur_model(ur.model))
     except ValueError as err:
         raise ConfigError(f"reference.centre_m: {err}") from None
     if np.any(limits.joint_excess(q0) > 0):
