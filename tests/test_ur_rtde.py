@@ -32,7 +32,7 @@ DT = 0.008
 class FakeUR:
     """A kinematic robot: speedL ramps the TCP velocity to the command at the given
     acceleration over one tick and moves the joints through the Jacobian; a watchdog that
-    is not kicked for longer than its period raises a protective stop."""
+    sees no command or kick for longer than its period raises a protective stop."""
 
     def __init__(self, q0: np.ndarray, *, dt: float = DT) -> None:
         self.q = np.array(q0, dtype=float)
@@ -53,6 +53,7 @@ class FakeUR:
         if self.refuse_speedl or self.protective or not self.script:
             return False
         self.speedl.append(list(xd))
+        self.since_kick = 0.0  # a command updates the register the watchdog watches
         self.advance(np.asarray(xd, dtype=float), acceleration)
         return True
 
@@ -132,7 +133,7 @@ def adapter(*overrides: str, q0: np.ndarray | None = None) -> tuple[RTDEPlant, F
     return plant, robot
 
 
-def test_connection_is_lazy_and_sets_the_watchdog_first() -> None:
+def test_connection_is_lazy_and_the_watchdog_comes_with_the_first_command() -> None:
     opened = []
     cfg = rtde_cfg("plant.ur.watchdog_hz=40")
     robot = FakeUR(start_q(cfg))
@@ -145,12 +146,18 @@ def test_connection_is_lazy_and_sets_the_watchdog_first() -> None:
     assert opened == [] and robot.calls == []  # building the plants does not touch the robot
     y = plant.measure(0)
     assert opened == [1]
-    assert robot.names()[0] == "setWatchdog" and robot.watchdog_hz == 40
+    # no watchdog yet: a runner may wait between connecting and its first tick
+    assert "setWatchdog" not in robot.names() and robot.watchdog_hz is None
     np.testing.assert_allclose(y[:, 0], ref.at([0.0])[:, 0, 0], atol=1e-9)
     np.testing.assert_allclose(ideal.state[:, 0], y[:, 0], atol=1e-9)
     assert np.isnan(plant.theta_at(0)).all()
     plant.measure(1)
     assert opened == [1]
+    plant.step(0, np.zeros(3))
+    names = robot.names()
+    assert names.index("setWatchdog") < names.index("speedL") and robot.watchdog_hz == 40
+    plant.step(1, np.zeros(3))
+    assert robot.names().count("setWatchdog") == 1
 
 
 def test_speedl_integrates_the_commanded_acceleration() -> None:
@@ -161,8 +168,9 @@ def test_speedl_integrates_the_commanded_acceleration() -> None:
     for k in range(n):
         plant.measure(k)
         plant.step(k, u)
-    # one speedL per tick, each followed by a watchdog kick
-    assert robot.names()[1:] == ["speedL", "kickWatchdog"] * n
+    # one speedL per tick after the watchdog is set; the command itself feeds the watchdog
+    # (a kick after it would overwrite the command register within the controller's cycle)
+    assert robot.names() == ["setWatchdog", *["speedL"] * n]
     sent = np.array(robot.speedl)[:, :3]
     np.testing.assert_allclose(sent, np.outer(np.arange(1, n + 1), u * DT), atol=1e-12)
     # the acceleration bound of speedL lets the robot follow within every tick
@@ -250,7 +258,7 @@ def test_stalled_loop_trips_the_watchdog_and_the_adapter_stops() -> None:
         plant.measure(k)
         plant.step(k, np.array([0.1, 0.0, 0.0]))
     assert not robot.protective
-    for _ in range(6):  # 48 ms without a kick: more than 1/25 Hz
+    for _ in range(6):  # 48 ms without a command: more than 1/25 Hz
         robot.tick()
     assert robot.protective
     with pytest.raises(RobotError, match="protective stop"):
@@ -361,11 +369,12 @@ def test_tool_reports_and_moves_to_start(capsys: pytest.CaptureFixture[str]) -> 
 
 def test_simulated_robot_watchdog() -> None:
     robot = SimulatedUR(load_config(None, ["plant.kind=ur5"]))
-    robot.setWatchdog(25.0)
-    for _ in range(5):
-        assert robot.speedL([0.0] * 6, 1.0, 0.0)
+    robot.setWatchdog(25.0)  # 40 ms: 5 ticks
+    for _ in range(50):
+        assert robot.speedL([0.0] * 6, 1.0, 0.0)  # every command feeds it
+    robot.idle(5)
     assert not robot.isProtectiveStopped()
-    for _ in range(5):
-        robot.speedL([0.0] * 6, 1.0, 0.0)
+    assert robot.speedL([0.0] * 6, 1.0, 0.0)
+    robot.idle(6)
     assert robot.isProtectiveStopped()
     assert not robot.speedL([0.0] * 6, 1.0, 0.0)

@@ -8,8 +8,11 @@ Every tick the adapter
    counted, and the commanded velocity brakes to rest at ``brake_decel_mps2`` instead;
 3. integrates the acceleration into the commanded TCP velocity and sends it with ``speedL``
    (the rotational part holds the start orientation with a small proportional term);
-4. kicks the RTDE watchdog, which stops the robot by itself when the kicks stop for longer
-   than ``1 / watchdog_hz`` (a crashed or stalled process, a lost link).
+4. feeds the RTDE watchdog, which stops the robot by itself when no command came for longer
+   than ``1 / watchdog_hz`` (a crashed or stalled process, a lost link). Each ``speedL``
+   writes the register the watchdog watches, so it is the kick: a ``kickWatchdog`` after it
+   would overwrite the command register within the same controller cycle (ur_rtde's control
+   script reads one command per cycle) and the command would be lost.
 
 The robot is reached through the small :class:`URRobot` interface, so the adapter's logic is
 tested against a fake robot; :func:`connect_rtde` builds the real one from ur_rtde's control
@@ -199,6 +202,7 @@ class RTDEPlant(Plant):
         self.applied = np.zeros(3)
         self._reading: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray] | None = None
         self._failures = 0
+        self._watchdog_armed = False
         self.closed = False
         # counters
         self.refused_ticks = 0
@@ -212,15 +216,19 @@ class RTDEPlant(Plant):
     # ------------------------------------------------------------------ connection
 
     def connect(self) -> URRobot:
-        """Connect (once), set the watchdog and check the robot stands at the start point."""
+        """Connect (once) and check the robot stands still at the start point.
+
+        The RTDE watchdog is set with the first command, not here: between connecting and the
+        first tick a runner may wait (for its peer, a start signal), and a watchdog armed
+        then would stop the control script before the run begins.
+        """
         if self.robot is not None:
             return self.robot
         if self.closed:
             raise RobotError("the robot connection was closed")
         robot = self._connect()
-        if not robot.setWatchdog(self.ur.watchdog_hz):
-            raise RobotError("could not set the RTDE watchdog")
         self.robot = robot
+        self._watchdog_armed = False
         self._check_safety()
         p, v, rot, _, _ = self._read()
         dist = float(np.linalg.norm(p - self.start))
@@ -241,7 +249,13 @@ class RTDEPlant(Plant):
         return robot
 
     def close(self) -> None:
-        """Brake to rest and stop the control script (safe to call more than once)."""
+        """Brake to rest and stop the control script (safe to call more than once).
+
+        Once the watchdog is armed, the brake is a ramp of ``speedL`` commands, one per tick
+        at ``brake_decel_mps2``, which keeps feeding the watchdog (a blocking ``speedStop``
+        longer than its period would have the controller stop the program mid-brake); the
+        ``speedStop`` then starts at rest.
+        """
         robot = self.robot
         self.robot = None
         self.closed = True
@@ -249,9 +263,27 @@ class RTDEPlant(Plant):
             return
         atexit.unregister(self.close)
         try:
+            if self._watchdog_armed:
+                self._ramp_to_rest(robot)
             robot.speedStop(self.ur.brake_decel_mps2)
         finally:
             robot.stopScript()
+
+    def _ramp_to_rest(self, robot: URRobot) -> None:
+        import time
+
+        dt = self.time_step
+        v = self.v_cmd.copy()
+        step = self.ur.brake_decel_mps2 * dt
+        deadline = time.monotonic()
+        for _ in range(int(float(np.linalg.norm(v)) / step) + 2):
+            speed = float(np.linalg.norm(v))
+            v = v * (max(0.0, speed - step) / speed) if speed > 0 else v
+            if not robot.speedL([*(float(x) for x in v), 0.0, 0.0, 0.0], self.speedl_accel, 0.0):
+                return
+            deadline += dt
+            time.sleep(max(0.0, deadline - time.monotonic()))
+        self.v_cmd = np.zeros(3)
 
     def __enter__(self) -> RTDEPlant:
         self.connect()
@@ -311,6 +343,11 @@ class RTDEPlant(Plant):
         if wn > ROTATION_SPEED_MAX:
             w *= ROTATION_SPEED_MAX / wn
         xd = [*(float(x) for x in self.v_cmd), *(float(x) for x in w)]
+        if not self._watchdog_armed:
+            if not robot.setWatchdog(self.ur.watchdog_hz):
+                self.close()
+                raise RobotError("could not set the RTDE watchdog")
+            self._watchdog_armed = True
         if robot.speedL(xd, self.speedl_accel, 0.0):
             self._failures = 0
         else:
@@ -319,7 +356,6 @@ class RTDEPlant(Plant):
             if self._failures >= MAX_COMMAND_FAILURES:
                 self.close()
                 raise RobotError(f"the robot refused {self._failures} speedL commands in a row")
-        robot.kickWatchdog()
         self._reading = None
 
     def counters(self) -> dict[str, int]:
@@ -432,8 +468,9 @@ class SimulatedUR:
 
     Each ``speedL`` call advances the arm one tick: it accelerates towards the commanded TCP
     velocity at most at the given acceleration (the robot's ramp) and holds its orientation.
-    The watchdog trips (a protective stop here) when ``speedL`` calls come without kicks for
-    longer than ``1 / min_frequency``. Readings come without noise.
+    The watchdog trips (a protective stop here) when no command (``speedL``, a kick) came for
+    longer than ``1 / min_frequency``: :meth:`idle` lets robot time pass without one.
+    Readings come without noise.
 
     Parameters
     ----------
@@ -462,11 +499,17 @@ class SimulatedUR:
         if self.protective_stop or not self.script_running:
             return False
         self.commands.append(list(xd))
+        self._since_kick = 0  # a command feeds the watchdog, as on the robot
         self._advance(np.asarray(xd[:3], dtype=float), acceleration)
-        self._since_kick += 1
-        if self.watchdog_ticks is not None and self._since_kick > self.watchdog_ticks:
-            self.protective_stop = True
         return True
+
+    def idle(self, ticks: int) -> None:
+        """Robot time passes without a command; the watchdog trips past its period."""
+        for _ in range(ticks):
+            self._since_kick += 1
+            if self.watchdog_ticks is not None and self._since_kick > self.watchdog_ticks:
+                self.protective_stop = True
+            self._advance(self.arm.v_cmd.copy() if not self.protective_stop else np.zeros(3), 1e9)
 
     def speedStop(self, a: float) -> None:
         for _ in range(10_000):

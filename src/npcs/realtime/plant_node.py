@@ -186,8 +186,12 @@ class PlantNode:
     def warm_up(self) -> None:
         """Run the plant model, the compensator and the codec once on throwaway copies, so
         lazy initialisation and kernel compilation happen before tick 0, not in it; then
-        freeze what is allocated so far out of the garbage collector's way."""
-        plant, ideal, _ = make_plants(self.cfg, 4)
+        freeze what is allocated so far out of the garbage collector's way. A real robot is
+        never a throwaway: its simulated twin stands in for it."""
+        cfg = self.cfg
+        if cfg.plant.kind == "ur5_rtde":
+            cfg = cfg.model_copy(update={"plant": cfg.plant.model_copy(update={"kind": "ur5"})})
+        plant, ideal, _ = make_plants(cfg, 4)
         comp = make_compensator(self.cfg, self.n_axes, brake_timeout_s=self.cfg.realtime.watchdog_s)
         u = np.zeros(self.n_axes)
         for k in range(2):
