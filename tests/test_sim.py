@@ -184,17 +184,21 @@ def test_compiled_engine_equals_object_engine(case: dict[str, object]) -> None:
             assert b.metrics[key] == value, key
 
 
-def test_long_baseline_estimator_brings_prediction_close_to_ideal() -> None:
-    # beyond the paper: with the 25-tick regression and a shorter memory the base scenario's
-    # RMS deviation from the ideal drops below 10 % of the reference amplitude
+def test_predictor_close_to_ideal_and_long_baseline_survives_velocity_noise() -> None:
+    # DESIGN.md's defaults (1 mm, 1 mm/s noise; lambda 0.98): the paper's one-tick regression
+    # keeps the predictor's RMS deviation from the ideal below 10 % of the 0.1 m amplitude
     paper = simulate(make_cfg("sim.duration_s=30")).metrics["rss"]
-    better = simulate(
-        make_cfg(
-            "sim.duration_s=30", "controller.estimator_baseline_ticks=25", "controller.forgetting_factor=0.98"
-        )
+    assert paper**0.5 < 0.1 * 0.1
+    # with tenfold velocity noise the one-tick regression is biased (errors in variables) and
+    # the loop falls far from the ideal; the 25-tick regression cancels the shared noise
+    noisy = "plant.noise_std=[1e-3, 1e-2]"
+    one_tick = simulate(make_cfg("sim.duration_s=30", noisy)).metrics["rss"]
+    long_baseline = simulate(
+        make_cfg("sim.duration_s=30", noisy, "controller.estimator_baseline_ticks=25")
     ).metrics["rss"]
-    assert better < paper / 10
-    assert better**0.5 < 0.1 * 0.1
+    assert one_tick**0.5 > 0.1 * 0.1
+    assert long_baseline < one_tick / 10
+    assert long_baseline**0.5 < 0.1 * 0.1
 
 
 def test_reordering_happens_and_is_handled() -> None:

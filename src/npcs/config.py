@@ -148,7 +148,9 @@ class PlantConfig(_Model):
     kind: Literal["axis", "ur5", "ur5_rtde"] = "axis"
     """'axis': the paper's one-axis plant; 'ur5': a UR5 in MuJoCo, driven in x, y, z;
     'ur5_rtde': a real UR through ur_rtde (see docs/ur_robot.md)."""
-    noise_std: tuple[NonNegFloat, NonNegFloat] = (1e-3, 1e-2)
+    noise_std: tuple[NonNegFloat, NonNegFloat] = (1e-3, 1e-3)
+    """Std of the Gaussian sensor noise on position [m] and velocity [m/s], independent per tick
+    and output (DESIGN.md: one distribution, 1 mm and 1 mm/s)."""
     variation: Literal["none", "paper"] = "paper"
     accel_limit_mps2: PositiveFloat = 5.0
     """Commands beyond this magnitude are clamped (and counted) at the plant."""
@@ -186,7 +188,8 @@ class ControllerConfig(_Model):
     use_integrator: bool = True
     use_old_control: bool = True
     use_estimator: bool = True
-    forgetting_factor: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.999
+    forgetting_factor: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.98
+    """RLS forgetting factor, one for all parameters (DESIGN.md: 0.98; 0.999 lags the schedule)."""
     estimator_p0: PositiveFloat = 1.0
     """Initial covariance of the RLS estimator (times the identity)."""
     estimator_baseline_ticks: Annotated[int, Field(ge=1, le=1024)] = 1
