@@ -91,3 +91,17 @@ def test_never_applies_an_older_packet(events: list[tuple[int, int, int]]) -> No
         source = int(u // 1000)
         assert source in held
         assert source <= newest
+
+
+def test_non_finite_input_is_never_applied() -> None:
+    # a NaN or infinite value (an upstream bug; the codec refuses them on the wire) makes the
+    # plant brake on its measured velocity instead, and is counted
+    c = DelayCompensator(accel_limit=5.0, brake_gain=2.0)
+    bad = ControlPacket(3, 10, np.array([[1.0, np.nan, np.inf, -np.inf]]))
+    c.receive(bad, tick=9)
+    assert c.input_for(10, np.array([0.5]))[0] == 1.0
+    for tick in (11, 12, 13):
+        u = c.input_for(tick, np.array([0.5]))
+        assert np.isfinite(u).all() and u[0] == -1.0 and c.braking
+    assert c.nonfinite_inputs == 3
+    assert np.isfinite(c.input_for(14, np.array([np.nan]))).all()  # no velocity either: hold still

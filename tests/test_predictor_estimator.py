@@ -34,7 +34,7 @@ def _case(seed: int, n_axes: int, m: int, rtt: int, width: int) -> dict[str, obj
     }
 
 
-def _plan(fn, c, integrator: bool, pred: bool, old: bool) -> np.ndarray:  # type: ignore[no-untyped-def]
+def _plan(fn, c, integrator: bool, pred: bool, old: bool, delayed: bool = False) -> np.ndarray:  # type: ignore[no-untyped-def]
     out = np.zeros((c["y"].shape[0], c["width"]))
     fn(
         c["y"],
@@ -44,6 +44,7 @@ def _plan(fn, c, integrator: bool, pred: bool, old: bool) -> np.ndarray:  # type
         integrator,
         pred,
         old,
+        delayed,
         c["m"],
         c["a"],
         c["s"],
@@ -63,15 +64,37 @@ def _plan(fn, c, integrator: bool, pred: bool, old: bool) -> np.ndarray:  # type
     integrator=st.booleans(),
     pred=st.booleans(),
     old=st.booleans(),
+    delayed=st.booleans(),
 )
 @settings(max_examples=300, deadline=None)
 def test_fast_plan_equals_plain(
-    seed: int, n_axes: int, m: int, rtt: int, width: int, integrator: bool, pred: bool, old: bool
+    seed: int,
+    n_axes: int,
+    m: int,
+    rtt: int,
+    width: int,
+    integrator: bool,
+    pred: bool,
+    old: bool,
+    delayed: bool,
 ) -> None:
     c = _case(seed, n_axes, m, rtt, width)
-    fast = _plan(plan_fast, c, integrator, pred, old)
-    plain = _plan(plan_plain, c, integrator, pred, old)
+    fast = _plan(plan_fast, c, integrator, pred, old, delayed)
+    plain = _plan(plan_plain, c, integrator, pred, old, delayed)
     np.testing.assert_allclose(fast, plain, rtol=1e-12, atol=1e-12)
+
+
+def test_delayed_lqr_reading_is_the_local_law_applied_late() -> None:
+    # without the predictor, the plain delayed LQR: the whole window is -K (y[m] - r[m]), whatever
+    # the model, the RTT or the inputs already sent; the paper's reading uses the reference at a
+    c = _case(11, 2, 7, 25, 16)
+    out = _plan(plan_plain, c, True, False, True, True)
+    for ax in range(2):
+        expected = -(GAIN @ (c["y"][ax, :2] - c["ref"][ax, c["m"]]))
+        np.testing.assert_allclose(out[ax], expected, rtol=0, atol=1e-15)
+    paper = _plan(plan_plain, c, True, False, False, False)
+    a, s = c["a"], c["s"]
+    np.testing.assert_allclose(paper[0, a - s], -(GAIN @ (c["y"][0, :2] - c["ref"][0, a])), atol=1e-15)
 
 
 @given(seed=st.integers(0, 2**32 - 1), rtt=st.integers(0, 60), old=st.booleans())

@@ -141,6 +141,8 @@ ENGINE_CASES = st.fixed_dictionaries(
         "sim.seed": st.integers(0, 1000),
         "controller.delay_margin": st.integers(1, 32),
         "controller.use_predictor": st.booleans(),
+        "controller.without_predictor": st.sampled_from(["paper", "delayed_lqr"]),
+        "controller.answer_every": st.sampled_from([1, 3]),
         "controller.use_integrator": st.booleans(),
         "controller.use_old_control": st.booleans(),
         "controller.use_estimator": st.booleans(),

@@ -185,6 +185,14 @@ class ControllerConfig(_Model):
     horizon: Annotated[int, Field(ge=1, le=4096)] = 100
     delay_margin: Annotated[int, Field(ge=1, le=1024)] = 16
     use_predictor: bool = True
+    without_predictor: Literal["paper", "delayed_lqr"] = "paper"
+    """How the loop runs with use_predictor = false. 'paper' (the paper's "assumes no delay"):
+    the received state is taken as the current one and the loop is closed from the predicted
+    arrival tick with the reference there. 'delayed_lqr': the plain delayed LQR, every value of
+    the window -K (y[m] - r[m]), the local law applied late."""
+    answer_every: Annotated[int, Field(ge=1, le=1024)] = 1
+    """Answer only every n-th new state packet received (a slow or rate-limited controller);
+    the others still feed the RTT estimate and the estimator. 1: answer each one (the paper)."""
     use_integrator: bool = True
     use_old_control: bool = True
     use_estimator: bool = True

@@ -5,7 +5,7 @@ packet never replaces a newer one, and applies that packet's value for the curre
 Before the newest packet's window starts it falls back to the packet it replaced; past the
 window's end it holds the last value (the paper) or, with a brake timeout, holds it for that
 long and then brakes to rest with local velocity damping. Every input is clamped to the
-acceleration limit.
+acceleration limit, and a non-finite one is never applied: the plant brakes instead.
 """
 
 from __future__ import annotations
@@ -61,6 +61,7 @@ class DelayCompensator:
         self.brake_ticks = 0
         self.brake_trips = 0
         self.clamps = 0
+        self.nonfinite_inputs = 0
         self.last_brake_tick = -1
 
     @property
@@ -125,6 +126,12 @@ class DelayCompensator:
                     u = self._brake(velocity)
                 else:
                     u = pkt.values[:, n - 1].copy()
+        if not np.isfinite(u).all():
+            # never applied: the plant brakes instead (or holds still without a velocity)
+            self.nonfinite_inputs += 1
+            u = self._brake(velocity)
+            if not np.isfinite(u).all():
+                u = np.zeros(self.n_axes)
         if self.braking:
             self.brake_ticks += 1
             self.last_brake_tick = tick

@@ -8,7 +8,10 @@ predicted to arrive, the plan is, per axis:
   ``u[j] = -K (x_hat[j] - r[j])`` from ``a`` on;
 * with the predictor but without ``use_old_control``: close the loop from ``m`` on, as if the
   new inputs applied at once;
-* without the predictor: take ``y`` as the state at ``a`` and close the loop from there.
+* without the predictor, two readings: the paper's ("assumes no delay"): take ``y`` as the
+  state at ``a`` and close the loop from there, with the reference at ``a`` on; or the plain
+  delayed LQR (``delayed_lqr``): every value of the window is ``-K (y - r[m])``, the law of
+  the local loop applied late.
 
 The window ``[s, s + M)`` of those inputs is the packet's payload; its ticks before ``a`` keep
 the inputs already sent (``use_old_control``) or, without it, whatever the plan gives there.
@@ -43,6 +46,7 @@ def plan_plain(
     integrator: bool,
     use_predictor: bool,
     use_old_control: bool,
+    delayed_lqr: bool,
     m: int,
     a: int,
     s: int,
@@ -58,6 +62,8 @@ def plan_plain(
     theta : ndarray, shape (n_axes, 3)      model parameters
     gain : ndarray, shape (2,)              LQR gain K
     dt : float                              sample time T [s]
+    integrator, use_predictor, use_old_control : bool   the modes above
+    delayed_lqr : bool                      without the predictor: the plain delayed LQR reading
     m, a, s : int                           measured tick, predicted arrival, window start; m <= s <= a
     planned : ndarray, shape (n_axes, >= a-m)  inputs already sent for ticks m .. a-1 [m/s^2]
     ref : ndarray, shape (n_axes, > s+M-1, 2)  reference by tick [m, m/s]
@@ -77,6 +83,8 @@ def plan_plain(
                 if j >= s:
                     out[ax, j - s] = u
                 x = _step(x, u, th, dt, integrator, model)
+        elif delayed_lqr:
+            out[ax, :] = _lqr(gain, np.array(y[ax, :2], dtype=float), r[m])
         else:
             y0 = np.array(y[ax, :2], dtype=float)
             for j in range(s, a):
@@ -128,6 +136,7 @@ def plan_fast(
     integrator: bool,
     use_predictor: bool,
     use_old_control: bool,
+    delayed_lqr: bool,
     m: int,
     a: int,
     s: int,
@@ -153,6 +162,11 @@ def plan_fast(
             x2 = y[ax, 1]
             first = m
             start_closed = a if use_old_control else m
+        elif delayed_lqr:
+            u0 = -(k1 * (y[ax, 0] - ref[ax, m, 0]) + k2 * (y[ax, 1] - ref[ax, m, 1]))
+            for j in range(width):
+                out[ax, j] = u0
+            continue
         else:
             for j in range(s, a):
                 if use_old_control:

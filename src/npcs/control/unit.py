@@ -75,7 +75,10 @@ class ControlUnit:
         # counters
         self.packets_sent = 0
         self.old_states = 0
+        self.unanswered_states = 0
         self.horizon_overruns = 0
+        self.nonfinite_plans = 0
+        self._fresh_states = 0
 
     @property
     def rtt_s(self) -> float:
@@ -102,6 +105,10 @@ class ControlUnit:
             self.old_states += 1
             return None
         self._newest_state = m
+        self._fresh_states += 1
+        if (self._fresh_states - 1) % self.cfg.answer_every != 0:
+            self.unanswered_states += 1
+            return None
         # 3. the window, centred on the predicted arrival tick, inside the horizon
         width = self.margin
         half = width // 2
@@ -124,6 +131,7 @@ class ControlUnit:
             cfg.use_integrator,
             cfg.use_predictor,
             cfg.use_old_control,
+            cfg.without_predictor == "delayed_lqr",
             m,
             a,
             s,
@@ -131,6 +139,10 @@ class ControlUnit:
             ref,
             out,
         )
+        if not np.isfinite(out).all():
+            # a broken model (say, an estimator gone non-finite) never reaches the plant
+            self.nonfinite_plans += 1
+            return None
         self._remember(a, s, out)
         self.packets_sent += 1
         return ControlPacket(m, s, out.copy())

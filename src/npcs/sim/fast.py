@@ -59,8 +59,11 @@ FloatArray = NDArray[np.float64]
     C_FWD_LOST,
     C_FB_QDROP,
     C_FWD_QDROP,
+    C_UNANSWERED,
+    C_NONFINITE_PLANS,
+    C_NONFINITE_INPUTS,
     N_COUNTERS,
-) = range(22)
+) = range(25)
 
 
 def fast_supported(cfg: Config) -> bool:
@@ -252,6 +255,8 @@ def _run(
     state_size = iparams[7]
     control_size = iparams[8]
     baseline = iparams[9]
+    answer_every = iparams[10]
+    delayed_lqr = iparams[11] != 0
     lam = fparams[0]
     alpha = fparams[3]
     brake_gain = fparams[4]
@@ -275,6 +280,7 @@ def _run(
     n_rtt = 0
     newest_answer_seen = -1
     newest_state = -1
+    fresh_states = 0
     buf_len = max(4 * (horizon + width), 1024)
     buf = np.zeros((1, buf_len))
     base = 0
@@ -397,6 +403,10 @@ def _run(
                     counters[C_OLD_STATES] += 1
                     continue
                 newest_state = m
+                fresh_states += 1
+                if (fresh_states - 1) % answer_every != 0:
+                    counters[C_UNANSWERED] += 1
+                    continue
                 a = m + math.floor(rtt_ticks + 0.5)
                 a_max = m + horizon - width + half
                 if a > a_max:
@@ -427,6 +437,7 @@ def _run(
                     use_int,
                     use_pred,
                     use_old,
+                    delayed_lqr,
                     m,
                     a,
                     s,
@@ -434,6 +445,13 @@ def _run(
                     ref,
                     out,
                 )
+                finite = True
+                for j in range(width):
+                    if not math.isfinite(out[0, j]):
+                        finite = False
+                if not finite:
+                    counters[C_NONFINITE_PLANS] += 1
+                    continue
                 end = s + width
                 buf[0, a - base : end - base] = out[0, a - s :]
                 plan_end = end
@@ -499,6 +517,12 @@ def _run(
                     u = -brake_gain * y2
                 else:
                     u = c_vals[width - 1]
+        if not math.isfinite(u):
+            counters[C_NONFINITE_INPUTS] += 1
+            braking = True
+            u = -brake_gain * y2
+            if not math.isfinite(u):
+                u = 0.0
         if braking:
             counters[C_BRAKE_TICKS] += 1
             if not was_braking:
@@ -546,7 +570,7 @@ def _run(
         y2_prev = y2
         u_prev = u
         ticks_run = k + 1
-        if abs(row[1] - row[3]) > divergence:
+        if not abs(row[1] - row[3]) <= divergence:  # NaN counts as diverged
             diverged = True
             break
     _ = flags_braking, clamped
@@ -585,6 +609,8 @@ def simulate_fast(cfg: Config) -> RunResult:
             state_packet_size(1),
             control_packet_size(1, ctl.delay_margin),
             ctl.estimator_baseline_ticks,
+            ctl.answer_every,
+            ctl.without_predictor == "delayed_lqr",
         ],
         dtype=np.int64,
     )
@@ -629,6 +655,9 @@ def simulate_fast(cfg: Config) -> RunResult:
         "brake_trips": int(counters[C_BRAKE_TRIPS]),
         "clamped_ticks": int(counters[C_CLAMPS]),
         "horizon_overruns": int(counters[C_OVERRUNS]),
+        "unanswered_states": int(counters[C_UNANSWERED]),
+        "nonfinite_plans": int(counters[C_NONFINITE_PLANS]),
+        "nonfinite_inputs": int(counters[C_NONFINITE_INPUTS]),
     }
     metrics = compute_metrics(
         cfg,

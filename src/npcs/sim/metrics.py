@@ -10,7 +10,17 @@ from numpy.typing import NDArray
 
 from ..config import Config
 
-__all__ = ["AXIS_NAMES", "PER_AXIS", "trace_columns", "compute_metrics", "rss", "axis_metrics"]
+__all__ = [
+    "AXIS_NAMES",
+    "PER_AXIS",
+    "trace_columns",
+    "compute_metrics",
+    "rss",
+    "axis_metrics",
+    "instability",
+    "GROWTH_FACTOR",
+    "SATURATED_FRACTION",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -81,6 +91,75 @@ def axis_metrics(trace: dict[str, FloatArray], eval_start_s: float, n_axes: int 
     }
 
 
+GROWTH_WINDOWS = 8
+"""The evaluation interval is cut into this many equal windows for the growth test."""
+GROWTH_FACTOR = 4.0
+"""Growing: the RMS error to the ideal in the last window is at least this many times that
+in the window ending at the middle of the interval, and it rose over each of the last three."""
+GROWTH_FLOOR_M = 1e-6
+"""...and the last window's RMS error is at least this [m] (far above rounding, far below
+any tracking error that matters), so a perfect loop's rounding noise is never 'growing'."""
+SATURATED_FRACTION = 0.05
+"""Saturated oscillation: in the last quarter of the evaluation interval the networked
+plant's input sits at the acceleration limit in at least this fraction of the ticks, ..."""
+SATURATED_SWITCHES = 4
+"""... switching between the two limits at least this many times, while the ideal loop's
+input sits there in at most a fifth as many ticks (so a reference that simply asks for more
+than the limit, which saturates the ideal as well, is not an instability)."""
+
+
+def instability(
+    trace: dict[str, FloatArray],
+    *,
+    eval_start_s: float,
+    accel_limit: float,
+    n_axes: int = 1,
+    diverged: bool = False,
+    nonfinite: int = 0,
+) -> str | None:
+    """Why the run counts as unstable, or None.
+
+    Unstable means any of: it diverged (|x1 - x1_ideal| past ``sim.divergence_m``); a state or
+    an input went non-finite (``nonfinite`` counts the plans and inputs the controller and the
+    compensator refused as non-finite); the error to the ideal grew (see
+    :data:`GROWTH_FACTOR`); or the loop is held in a limit cycle by the acceleration clamp
+    (see :data:`SATURATED_FRACTION`). The last two catch unstable loops that stay below the
+    divergence bound over the run's duration.
+    """
+    if diverged:
+        return "diverged"
+    x = _axis_cols(trace, "x1", n_axes)
+    u = _axis_cols(trace, "u", n_axes)
+    if nonfinite or not (np.isfinite(x).all() and np.isfinite(_axis_cols(trace, "x2", n_axes)).all()):
+        return "non-finite"
+    if not np.isfinite(u).all():
+        return "non-finite"
+    t = trace["t"]
+    sel = t >= eval_start_s - 1e-12
+    n = int(sel.sum())
+    if n < 4 * GROWTH_WINDOWS:
+        return None
+    err = np.sqrt(np.sum((x[sel] - _axis_cols(trace, "x1_ideal", n_axes)[sel]) ** 2, axis=1))
+    windows = np.array_split(err, GROWTH_WINDOWS)
+    rms = np.array([np.sqrt(np.mean(w**2)) for w in windows])
+    mid = GROWTH_WINDOWS // 2 - 1
+    if rms[-1] >= GROWTH_FLOOR_M and rms[-1] >= GROWTH_FACTOR * rms[mid] and rms[-3] < rms[-2] < rms[-1]:
+        return "growing"
+    tail = slice(n - n // 4, n)
+    lim = accel_limit * (1.0 - 1e-12)
+    for ax in range(n_axes):
+        ua = u[sel][tail, ax]
+        ui = _axis_cols(trace, "u_ideal", n_axes)[sel][tail, ax]
+        at_limit = np.abs(ua) >= lim
+        frac = float(at_limit.mean())
+        frac_ideal = float((np.abs(ui) >= lim).mean())
+        signs = np.sign(ua[at_limit])
+        switches = int(np.count_nonzero(signs[1:] != signs[:-1]))
+        if frac >= SATURATED_FRACTION and switches >= SATURATED_SWITCHES and frac_ideal <= frac / 5:
+            return "saturated oscillation"
+    return None
+
+
 def _finite(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
@@ -126,9 +205,19 @@ def compute_metrics(
     ]
     fwd = trace["forward_delay"]
     fb = trace["feedback_delay"]
+    reason = instability(
+        trace,
+        eval_start_s=cfg.sim.eval_start_s,
+        accel_limit=cfg.plant.accel_limit_mps2,
+        n_axes=n_axes,
+        diverged=diverged,
+        nonfinite=int(counts.get("nonfinite_plans", 0)) + int(counts.get("nonfinite_inputs", 0)),
+    )
     m: dict[str, Any] = {
         "rss": _finite(rss(trace, cfg.sim.eval_start_s, n_axes)),
         "diverged": bool(diverged),
+        "unstable": reason is not None,
+        "unstable_reason": reason,
         "max_abs_error_m": _finite(float(abs_err[sel].max())) if sel.any() else None,
         "lqr_gain": [float(v) for v in np.ravel(lqr_gain)],
         "mean_rtt_s": _finite(float(rtt.mean())) if rtt.size else None,

@@ -190,7 +190,7 @@ def simulate(cfg: Config, *, progress: Callable[[int, int], None] | None = None)
         if plant.braking:
             flags |= FLAG_BRAKING
         ticks_run = k + 1
-        if np.abs(x[:, 0] - xi[:, 0]).max() > divergence:
+        if not np.abs(x[:, 0] - xi[:, 0]).max() <= divergence:  # NaN counts as diverged
             diverged = True
             break
         if progress is not None and k % report_every == 0:
@@ -214,6 +214,9 @@ def simulate(cfg: Config, *, progress: Callable[[int, int], None] | None = None)
         "brake_trips": comp.brake_trips,
         "clamped_ticks": comp.clamps,
         "horizon_overruns": unit.horizon_overruns,
+        "unanswered_states": unit.unanswered_states,
+        "nonfinite_plans": unit.nonfinite_plans,
+        "nonfinite_inputs": comp.nonfinite_inputs,
     }
     for prefix, p in (("", plant), ("ideal_", ideal)):
         counts.update({prefix + key: v for key, v in p.counters().items()})
