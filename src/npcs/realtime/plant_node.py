@@ -362,7 +362,7 @@ class PlantNode:
                     flags |= FLAG_BRAKING
                 ticks_run = k + 1
                 work[k] = now() - t0
-                if np.abs(x[:, 0] - xi[:, 0]).max() > divergence:
+                if not np.abs(x[:, 0] - xi[:, 0]).max() <= divergence:  # NaN counts as diverged
                     diverged = True
                     break
                 if k % status_every == 0 and (link is not None or on_status is not None):
@@ -401,6 +401,7 @@ class PlantNode:
                 "brake_ticks": comp.brake_ticks,
                 "brake_trips": comp.brake_trips,
                 "clamped_ticks": comp.clamps,
+                "nonfinite_inputs": comp.nonfinite_inputs,
                 "control_packets_accepted": comp.accepted,
             }
         )

@@ -151,6 +151,7 @@ def assemble(
         "brake_ticks": pc.get("brake_ticks", 0),
         "brake_trips": pc.get("brake_trips", 0),
         "clamped_ticks": pc.get("clamped_ticks", 0),
+        "nonfinite_inputs": pc.get("nonfinite_inputs", 0),
         "horizon_overruns": csum["horizon_overruns"],
         **plant.plant_counters,
     }
