@@ -38,7 +38,16 @@ FloatArray = NDArray[np.float64]
 
 LOG_COLUMNS = ("session", "tick", "t_recv", "t_done", "seq", "nbytes", "rtt_s", "rtt_sample")
 """Leading columns of a log row; ``3 * n_axes`` estimated parameters follow."""
-COUNT_SLOTS = ("rows", "overflow", "sessions", "old_states", "horizon_overruns", *REJECT_REASONS)
+COUNT_SLOTS = (
+    "rows",
+    "overflow",
+    "sessions",
+    "old_states",
+    "horizon_overruns",
+    "unanswered_states",
+    "nonfinite_plans",
+    *REJECT_REASONS,
+)
 
 
 class ControllerLog:
@@ -201,7 +210,7 @@ class ControllerNode:
         self._last_valid = t_recv
         unit = self.unit
         n_rtt = len(unit.rtt_samples)
-        overruns = unit.horizon_overruns
+        before = (unit.horizon_overruns, unit.old_states, unit.unanswered_states, unit.nonfinite_plans)
         cp = unit.on_state(sp)
         seq = -1.0
         nbytes = 0
@@ -213,11 +222,16 @@ class ControllerNode:
                 nbytes = len(out)
             except OSError:
                 nbytes = -len(out)
-        else:
-            self.log.add("old_states")
         t_done = now()
-        if unit.horizon_overruns != overruns:
-            self.log.add("horizon_overruns")
+        after = (unit.horizon_overruns, unit.old_states, unit.unanswered_states, unit.nonfinite_plans)
+        for name, b, a in zip(
+            ("horizon_overruns", "old_states", "unanswered_states", "nonfinite_plans"),
+            before,
+            after,
+            strict=True,
+        ):
+            if a != b:
+                self.log.add(name, a - b)
         rtt_sample = float(unit.rtt_samples[-1]) if len(unit.rtt_samples) != n_rtt else -1.0
         self.log.append(
             (
@@ -299,6 +313,8 @@ def controller_summary(rows: FloatArray, counts: dict[str, int]) -> dict[str, An
         "sessions": counts.get("sessions", 0),
         "old_states": counts.get("old_states", 0),
         "horizon_overruns": counts.get("horizon_overruns", 0),
+        "unanswered_states": counts.get("unanswered_states", 0),
+        "nonfinite_plans": counts.get("nonfinite_plans", 0),
         "log_overflow": counts.get("overflow", 0),
         "packets_rejected": {r: counts.get(r, 0) for r in REJECT_REASONS},
     }

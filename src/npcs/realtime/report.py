@@ -153,6 +153,8 @@ def assemble(
         "clamped_ticks": pc.get("clamped_ticks", 0),
         "nonfinite_inputs": pc.get("nonfinite_inputs", 0),
         "horizon_overruns": csum["horizon_overruns"],
+        "unanswered_states": csum["unanswered_states"],
+        "nonfinite_plans": csum["nonfinite_plans"],
         **plant.plant_counters,
     }
     metrics = compute_metrics(
@@ -174,6 +176,8 @@ def assemble(
             "controller_bytes_per_s",
             "old_states",
             "horizon_overruns",
+            "unanswered_states",
+            "nonfinite_plans",
         ):
             metrics[key] = None
     lat50, lat99, latmax = percentiles(plant.lateness, (50.0, 99.0, 100.0))
