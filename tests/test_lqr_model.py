@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from npcs.control.lqr import axis_lqr_gain, lqr_gain
+from npcs.control.lqr import axis_lqr_gain, delay_margin_s, frozen_delay_margin_s, lqr_gain
 from npcs.model import linear_model, rk4_step, theta_schedule, zoh_coefficients, zoh_step
 
 
@@ -89,3 +89,25 @@ def test_paper_schedule() -> None:
     np.testing.assert_allclose(th[:, 1], [-0.2, -0.2, -0.2, -0.2, -0.2, -0.5, -0.5, -0.5])
     np.testing.assert_allclose(th[:, 2], 0.1 * np.sin(2 * np.pi * t / 20.0))
     assert (theta_schedule("none", t) == [1.0, 0.0, 0.0]).all()
+
+
+@pytest.mark.parametrize("theta", [(1.0, 0.0, 0.0), (0.7, -0.5, 0.0), (1.0, -0.2, 0.3), (1.3, 0.4, 0.0)])
+def test_delay_margin_equals_python_control(theta: tuple[float, float, float]) -> None:
+    # the loop without predictor, u(t) = -K x(t - tau): phase margin over crossover of
+    # L(s) = theta1 (K2 s + K1) / (s (s - theta2)), against python-control's margin()
+    gain = axis_lqr_gain((1.0, 0.5), 0.1)
+    loop = control.tf([theta[0] * gain[1], theta[0] * gain[0]], [1.0, -theta[1], 0.0])
+    _, pm_deg, _, wc = control.margin(loop)
+    assert delay_margin_s(gain, theta) == pytest.approx(np.deg2rad(pm_deg) / wc, abs=1e-9)
+
+
+def test_frozen_delay_margin_of_the_paper_schedule() -> None:
+    # the schedule's damping only adds phase: its frozen-parameter margin exceeds the nominal 375 ms
+    gain = axis_lqr_gain((1.0, 0.5), 0.1)
+    theta = theta_schedule("paper", np.arange(0.0, 60.0, 0.008))
+    worst = frozen_delay_margin_s(gain, theta)
+    assert delay_margin_s(gain) == pytest.approx(0.3751, abs=1e-4)
+    # more gain shortens the margin, more damping lengthens it: the worst corner is theta1 = 1
+    # with the lighter damping theta2 = -0.2
+    assert worst == pytest.approx(delay_margin_s(gain, (1.0, -0.2, 0.0)), abs=1e-12)
+    assert worst > delay_margin_s(gain)
