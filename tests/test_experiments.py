@@ -4,18 +4,21 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
 from npcs.config import load_config
 from npcs.experiments.claims import evaluate_claims, summarise
 from npcs.experiments.runner import execute
+from npcs.experiments.stats import FULL_SEEDS, INCONCLUSIVE, NOT, REPRODUCED, VERDICTS, combine, one_sided
 from npcs.experiments.store import ResultStore, RunSpec
 
 SHORT = ["sim.duration_s=6", "sim.eval_start_s=2"]
@@ -179,31 +182,81 @@ def test_reproduce_end_to_end(tmp_path: Path) -> None:
     p = _cli("reproduce", "--quick", "--seeds", "1", "--out", str(out), "--no-progress")
     assert p.returncode == 0, p.stderr
     for f in ("report.md", "report.html", "results.parquet", "estimator.png", "predictor.png", "no_predictor.png",
-              "delay.png", "bandwidth.png", "margin.png", "loss.png", "features.png", "estimators.png"):  # fmt: skip
+              "delay.png", "bandwidth.png", "margin.png", "loss.png", "features.png", "lambda.png",
+              "estimators.png", "gap.png", "base_config.toml"):  # fmt: skip
         assert (out / f).stat().st_size > 0, f
     rows = pq.read_table(out / "results.parquet").to_pylist()
     from npcs.experiments.paper import ARM, BEYOND, EXPERIMENTS
 
     assert {r["experiment"] for r in rows} == {*EXPERIMENTS, *BEYOND, ARM}
-    for f in ("arm.png", "arm_paths.png", "arm_paths_improved.png"):
+    for f in ("arm.png", "arm_paths.png", "arm_paths_long.png"):
         assert (out / f).stat().st_size > 0, f
     md = (out / "report.md").read_text()
-    for claim in ("estimator", "predictor", "delay", "bandwidth", "margin", "loss", "features"):
+    for claim in ("estimator", "predictor", "delay", "bandwidth", "margin", "loss", "features", "lambda"):
         assert claim in md
-    assert "data:image/png;base64," in (out / "report.html").read_text()
+    html = (out / "report.html").read_text()
+    assert "data:image/png;base64," in html
+    assert "`" not in html.split("<body>", 1)[1]  # inline code is rendered, not shown as backticks
+    assert "docs/design.md" in md and "DESIGN.md section" not in md
     # the claims are recomputed from the stored table alone
-    claims = evaluate_claims(rows, amplitude=0.1)
-    assert all(c.verdict in ("reproduced", "partly", "not reproduced") for c in claims)
+    claims = evaluate_claims(rows)
+    assert all(c.verdict in VERDICTS for c in claims)
+    assert {c.key for c in claims} >= {"margin", "margin-every", "margin-bursty"}
     bw = next(c for c in claims if c.key == "bandwidth")
     assert (
         bw.verdict == "reproduced" and abs(bw.numbers["slope"] - 8 * 125) < 30
     )  # 8 bytes a value, 125 packets/s
+    # every figure a report links exists
+    for name in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md):
+        assert (out / name).is_file(), name
+    # a redraw from the store alone gives the same verdicts
+    q = _cli("plot", str(out))
+    assert q.returncode == 0, q.stderr
+    assert "report" in q.stdout
 
 
 def test_summary_statistics() -> None:
     s = summarise([1.0, 2.0, 3.0, 4.0, 100.0])
     assert s.median == 3.0 and s.q25 == 2.0 and s.q75 == 4.0 and s.ci_low <= 3.0 <= s.ci_high
     assert summarise([]).n == 0
+    assert "IQR" not in summarise([5.0]).text() and "n=1" in summarise([5.0]).text()
+
+
+def test_verdicts_need_the_effect_outside_the_spread() -> None:
+    # quick form (fewer than FULL_SEEDS seeds): every seed must agree
+    assert one_sided([1.2, 1.1, 1.3], threshold=1.0, claimed="above").verdict == REPRODUCED
+    assert one_sided([1.003, 0.999, 1.052], threshold=1.0, claimed="above").verdict == INCONCLUSIVE
+    assert one_sided([0.9, 0.8, 0.95], threshold=1.0, claimed="above").verdict == NOT
+    # full form: the bootstrap 95 % interval of the median must exclude the threshold
+    rng = np.random.default_rng(1)
+    clear = 1.1 + 0.01 * rng.standard_normal(20)
+    noisy = 1.003 + 0.05 * rng.standard_normal(20)  # a 0.3 % effect inside a 5 % spread
+    assert len(clear) >= FULL_SEEDS
+    t = one_sided(clear, threshold=1.0, claimed="above")
+    assert t.verdict == REPRODUCED and t.ci_low > 1.0
+    t = one_sided(noisy, threshold=1.0, claimed="above")
+    assert t.verdict == INCONCLUSIVE and t.ci_low < 1.0 < t.ci_high
+    assert one_sided(2.0 - clear, threshold=1.0, claimed="above").verdict == NOT
+    # a claim made of parts
+    assert combine([REPRODUCED, REPRODUCED]) == REPRODUCED
+    assert combine([REPRODUCED, INCONCLUSIVE]) == "partly"
+    assert combine([INCONCLUSIVE, NOT]) == INCONCLUSIVE
+    assert combine([NOT, NOT]) == NOT
+
+
+def test_paired_verdict_is_judged_on_ratios_not_on_pooled_spreads(tmp_path: Path) -> None:
+    # a feature whose off/on ratio is 1.02 in every seed is reproduced, although the RSS of the
+    # seeds spreads over a factor of ten: the pairing removes the spread between seeds
+    rows = []
+    for seed in range(3):
+        base = 10.0 ** (-6 + seed)
+        for label, rss in (("all on", base), ("no integrator", base * 1.02), ("no old control", base * 1.5),
+                           ("no estimator", base * (1.1 if seed else 0.95))):  # fmt: skip
+            rows.append({"experiment": "features", "value": None, "label": label, "seed": seed, "rss": rss})
+    claim = next(c for c in evaluate_claims(rows) if c.key == "features")
+    assert claim.numbers["no integrator"]["verdict"] == REPRODUCED
+    assert claim.numbers["no estimator"]["verdict"] == INCONCLUSIVE
+    assert claim.verdict == "partly"
 
 
 def test_realtime_reproduce_without_a_testbed_is_one_line(

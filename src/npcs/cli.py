@@ -45,15 +45,29 @@ def _print_summary(metrics: dict[str, Any], stream: Any = sys.stdout) -> None:
     def f(v: Any, fmt: str) -> str:
         return "n/a" if v is None else format(v, fmt)
 
+    three_d = (metrics.get("n_axes") or 1) > 1
+    state = ""
+    if metrics.get("unstable"):
+        state = f"   UNSTABLE ({metrics.get('unstable_reason')})"
     lines = [
-        f"RSS (t >= eval start)    {f(metrics.get('rss'), '.4g')} m^2"
-        + ("   DIVERGED" if metrics.get("diverged") else ""),
-        f"max |x1 - x1_ideal|      {f(metrics.get('max_abs_error_m'), '.4g')} m",
-        f"mean RTT                 {f(metrics.get('mean_rtt_s'), '.4f')} s",
-        f"state packets            {metrics.get('state_packets_delivered')}/{metrics.get('state_packets_sent')} delivered",
-        f"control packets          {metrics.get('control_packets_delivered')}/{metrics.get('control_packets_sent')} delivered",
-        f"controller bandwidth     {f(metrics.get('controller_bytes_per_s'), '.0f')} B/s",
-        f"simulated / wall time    {f(metrics.get('sim_time_s'), '.2f')} s / {f(metrics.get('wall_time_s'), '.3f')} s",
+        (
+            f"RSS, 3-D (t >= eval start) {f(metrics.get('rss'), '.4g')} m^2"
+            if three_d
+            else f"RSS (t >= eval start)      {f(metrics.get('rss'), '.4g')} m^2"
+        )
+        + state,
+        (
+            f"max 3-D distance to ideal  {f(metrics.get('max_abs_error_m'), '.4g')} m"
+            if three_d
+            else f"max |x1 - x1_ideal|        {f(metrics.get('max_abs_error_m'), '.4g')} m"
+        ),
+        f"RMS error to reference     {f(metrics.get('reference_rms_error_m'), '.4g')} m"
+        + (" (3-D)" if three_d else ""),
+        f"mean RTT                   {f(metrics.get('mean_rtt_s'), '.4f')} s",
+        f"state packets              {metrics.get('state_packets_delivered')}/{metrics.get('state_packets_sent')} delivered",
+        f"control packets            {metrics.get('control_packets_delivered')}/{metrics.get('control_packets_sent')} delivered",
+        f"controller bandwidth       {f(metrics.get('controller_bytes_per_s'), '.0f')} B/s",
+        f"simulated / wall time      {f(metrics.get('sim_time_s'), '.2f')} s / {f(metrics.get('wall_time_s'), '.3f')} s",
     ]
     print("\n".join(lines), file=stream)
 

@@ -1,28 +1,55 @@
 """The paper's claims, checked against a results table.
 
-Each claim gets the numbers that bear on it (medians over seeds with their spread, and a
-bootstrap 95 % interval of the median when there are enough seeds), the criterion used, and a
-verdict: ``reproduced``, ``partly`` or ``not reproduced``. The criteria are stated in the
-report next to the verdicts; they are fixed here and not tuned to the outcome.
+Each claim gets the numbers that bear on it, the criterion used and a verdict. Effects are
+judged on paired comparisons (same seed) by the rule of :mod:`npcs.experiments.stats`: in the
+full form a bootstrap 95 % interval of the median must exclude the threshold in the claimed
+direction, in the quick form every seed must agree; otherwise the verdict is
+``inconclusive``. The criteria are fixed here, stated in the report next to the verdicts, and
+not tuned to the outcome.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Claim", "Summary", "beyond_findings", "evaluate_claims", "group", "realtime_claims", "summarise"]
+from ..config import Config
+from ..control.lqr import axis_lqr_gain, delay_margin_s, frozen_delay_margin_s
+from ..model import theta_schedule
+from .stats import (
+    INCONCLUSIVE,
+    MISSING,
+    NOT,
+    NOT_SUPPORTED,
+    PARTLY,
+    REPRODUCED,
+    Summary,
+    column,
+    combine,
+    group,
+    one_sided,
+    paired,
+    summarise,
+)
 
-REPRODUCED = "reproduced"
-PARTLY = "partly"
-NOT = "not reproduced"
-MISSING = "not run"
+__all__ = [
+    "Claim",
+    "Margins",
+    "Summary",
+    "beyond_findings",
+    "evaluate_claims",
+    "group",
+    "margins_of",
+    "realtime_claims",
+    "summarise",
+]
+
+_PARAMS = ("theta1 (gain)", "theta2 (viscous)", "theta3 (bias)")
 
 
 @dataclass
@@ -35,148 +62,192 @@ class Claim:
     numbers: dict[str, Any] = field(default_factory=dict)
 
 
-@dataclass
-class Summary:
-    n: int
-    median: float
-    q25: float
-    q75: float
-    ci_low: float
-    ci_high: float
+@dataclass(frozen=True)
+class Margins:
+    """Analytic delay margins of the loop without predictor (continuous time, round trip)."""
 
-    def text(self, fmt: str = ".3g", unit: str = "") -> str:
-        if self.n == 0 or not math.isfinite(self.median):
-            return "n/a"
-        s = f"{self.median:{fmt}}{unit} (IQR {self.q25:{fmt}}–{self.q75:{fmt}}"
-        if self.n >= 8:
-            s += f"; 95 % CI of median {self.ci_low:{fmt}}–{self.ci_high:{fmt}}"
-        return s + f"; n={self.n})"
+    nominal_s: float
+    """With the nominal parameters theta = (1, 0, 0)."""
+    frozen_s: float
+    """The smallest over the parameter schedule's values, each taken as if frozen."""
 
 
-def summarise(values: Sequence[float], *, seed: int = 0) -> Summary:
-    x = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
-    if x.size == 0:
-        return Summary(0, math.nan, math.nan, math.nan, math.nan, math.nan)
-    med = float(np.median(x))
-    q25, q75 = (float(v) for v in np.percentile(x, [25, 75]))
-    lo = hi = med
-    if x.size >= 2:
-        rng = np.random.default_rng(seed)
-        boots = np.median(rng.choice(x, size=(2000, x.size), replace=True), axis=1)
-        lo, hi = (float(v) for v in np.percentile(boots, [2.5, 97.5]))
-    return Summary(int(x.size), med, q25, q75, lo, hi)
+def margins_of(cfg: Config) -> Margins:
+    gain = axis_lqr_gain(cfg.controller.q, cfg.controller.r)
+    t = np.arange(0.0, cfg.sim.duration_s, cfg.sim.time_step_s)
+    return Margins(delay_margin_s(gain), frozen_delay_margin_s(gain, theta_schedule(cfg.plant.variation, t)))
 
 
-def group(rows: Sequence[dict[str, Any]], experiment: str) -> dict[Any, list[dict[str, Any]]]:
-    """Rows of one experiment by their varied value (numeric value, else label), in plan order."""
-    out: dict[Any, list[dict[str, Any]]] = defaultdict(list)
-    for r in rows:
-        if r["experiment"] == experiment and r.get("error") is None:
-            key = r["value"] if r.get("value") is not None else r["label"]
-            out[key].append(r)
-    return dict(out)
+def _runs(rows: Sequence[dict[str, Any]], experiment: str) -> list[dict[str, Any]]:
+    return [r for v in group(rows, experiment).values() for r in v]
 
 
-def _col(rows: Sequence[dict[str, Any]], key: str) -> list[float]:
-    return [float(r[key]) for r in rows if r.get(key) is not None]
-
-
-def _by_seed(rows: Sequence[dict[str, Any]], key: str = "rss") -> dict[int, float]:
-    return {int(r["seed"]): float(r[key]) for r in rows if r.get(key) is not None}
+def _unstable(runs: Sequence[dict[str, Any]]) -> int:
+    return sum(bool(r.get("unstable", r.get("diverged"))) for r in runs)
 
 
 def _estimator(rows: Sequence[dict[str, Any]]) -> Claim:
     paper = "The estimator tracks the changing parameters with reasonable accuracy; its estimates are closer to the actual values than the constant approximations."
-    crit = "per parameter, the RMS error of theta_hat (t >= eval start) is below that of the nominal constants (1, 0, 0) in the median over seeds; reproduced if so for all three"
-    g = group(rows, "estimator")
-    runs = [r for v in g.values() for r in v]
+    crit = "per parameter, the paired ratio (same seed) of the RMS error of theta_hat (t >= eval start) to that of the nominal constants (1, 0, 0) lies below 1; reproduced if so for all three"
+    runs = _runs(rows, "estimator")
     if not runs:
         return Claim("estimator", paper, crit, MISSING, "")
-    parts, wins = [], 0
+    parts, verdicts = [], []
     nums: dict[str, Any] = {}
-    for i, name in enumerate(("theta1 (gain)", "theta2 (viscous)", "theta3 (bias)")):
-        est = summarise(_col(runs, f"theta_rms_error_{i}"))
-        nom = summarise(_col(runs, f"theta_nominal_rms_error_{i}"))
-        better = est.median < nom.median
-        wins += better
-        nums[name] = {"estimate_rms": est.median, "nominal_rms": nom.median}
-        parts.append(
-            f"{name}: estimate {est.text()} vs constants {nom.median:.3g} — {'closer' if better else 'farther'}"
+    for i, name in enumerate(_PARAMS):
+        est = summarise(column(runs, f"theta_rms_error_{i}"))
+        nom = summarise(column(runs, f"theta_nominal_rms_error_{i}"))
+        test = one_sided(
+            [
+                r[f"theta_rms_error_{i}"] / r[f"theta_nominal_rms_error_{i}"]
+                for r in runs
+                if r.get(f"theta_rms_error_{i}") is not None
+                and (r.get(f"theta_nominal_rms_error_{i}") or 0) > 0
+            ],
+            threshold=1.0,
+            claimed="below",
         )
-    verdict = REPRODUCED if wins == 3 else PARTLY if wins else NOT
-    return Claim("estimator", paper, crit, verdict, "; ".join(parts), nums)
+        verdicts.append(test.verdict)
+        nums[name] = {"rms_error": est.median, "nominal_rms_error": nom.median, "ratio": test.median}
+        parts.append(
+            f"{name}: RMS error {est.text()} against {nom.median:.3g} for the constants, ratio {test.text('.3f', '×')} — {test.verdict}"
+        )
+    return Claim("estimator", paper, crit, combine(verdicts), "; ".join(parts), nums)
 
 
 def _predictor(rows: Sequence[dict[str, Any]], amplitude: float) -> Claim:
     paper = "With the predictor the actual state behaves very close to the delay-free ideal."
-    crit = (
-        "RMS deviation from the ideal, sqrt(RSS), at most 10 % of the reference amplitude (median over seeds)"
-    )
-    runs = [r for v in group(rows, "predictor").values() for r in v]
-    if not runs:
+    crit = "per seed, the RMS deviation from the ideal, sqrt(RSS), as a fraction of the reference amplitude lies below 10 %"
+    runs = _runs(rows, "predictor")
+    if not runs or amplitude <= 0:
         return Claim("predictor", paper, crit, MISSING, "")
-    rss = summarise(_col(runs, "rss"))
-    rel = math.sqrt(rss.median) / amplitude if amplitude > 0 else math.nan
-    verdict = REPRODUCED if rel <= 0.1 else NOT
-    ev = f"RSS {rss.text(unit=' m²')}; RMS deviation {math.sqrt(rss.median) * 1000:.1f} mm = {rel:.0%} of the {amplitude * 1000:.0f} mm amplitude"
-    return Claim("predictor", paper, crit, verdict, ev, {"rss": rss.median, "relative_rms": rel})
+    rss = summarise(column(runs, "rss"))
+    test = one_sided([math.sqrt(v) / amplitude for v in column(runs, "rss")], threshold=0.1, claimed="below")
+    ref = summarise(column(runs, "reference_rms_error_m"))
+    ideal_ref = summarise(column(runs, "ideal_reference_rms_error_m"))
+    ev = (
+        f"RSS {rss.text(unit=' m²')}; RMS deviation {math.sqrt(rss.median) * 1000:.2f} mm, "
+        f"{test.text('.2%')} of the {amplitude * 1000:.0f} mm amplitude. (To the reference itself the networked "
+        f"loop is {ref.median * 1000:.1f} mm RMS off and the ideal {ideal_ref.median * 1000:.1f} mm: the paper's "
+        "loop is a regulator, see the controllers beyond the paper.)"
+    )
+    return Claim("predictor", paper, crit, test.verdict, ev, {"rss": rss.median, "relative_rms": test.median})
 
 
-def _no_predictor(rows: Sequence[dict[str, Any]]) -> Claim:
+def _first_unstable_rtt(rows: Sequence[dict[str, Any]], experiment: str) -> float | None:
+    """The smallest mean RTT of the sweep at which most seeds are unstable."""
+    g = group(rows, experiment)
+    for x in sorted(g):
+        if _unstable(g[x]) * 2 > len(g[x]):
+            return summarise(column(g[x], "mean_rtt_s")).median
+    return None
+
+
+def _no_predictor(rows: Sequence[dict[str, Any]], margins: Margins) -> Claim:
     paper = "Without the predictor the system does not follow the reference and seems unstable."
-    crit = "reproduced if the run diverges (|x1 - x1_ideal| > sim.divergence_m) for most seeds; partly if it stays bounded but its RSS is at least 10 times that with the predictor"
-    nop = [r for v in group(rows, "no-predictor").values() for r in v]
-    pred = [r for v in group(rows, "predictor").values() for r in v]
-    if not nop:
+    crit = (
+        "two readings of the loop without predictor (the paper's, which takes the received state as the current one "
+        "with the reference at arrival, and the plain delayed LQR): reproduced if both are unstable (diverged, "
+        "non-finite, growing or held in a limit cycle by the clamp) in every seed at the base scenario's RTT; "
+        "'not supported by the stated plant' if both are stable in every seed there while that RTT is below the "
+        "analytic delay margin of the loop; otherwise partly (one reading unstable) or inconclusive"
+    )
+    pred = _runs(rows, "predictor")
+    readings = {
+        "paper's reading": _runs(rows, "no-predictor"),
+        "delayed LQR": _runs(rows, "no-predictor-delayed"),
+    }
+    if not any(readings.values()):
         return Claim("no-predictor", paper, crit, MISSING, "")
-    div = sum(bool(r["diverged"]) for r in nop)
-    a, b = _by_seed(nop), _by_seed(pred)
-    ratios = [a[s] / b[s] for s in a if s in b and b[s] > 0]
-    ratio = summarise(ratios)
-    if div * 2 > len(nop):
+    parts = []
+    nums: dict[str, Any] = {"nominal_margin_s": margins.nominal_s, "frozen_margin_s": margins.frozen_s}
+    all_unstable, all_stable = [], []
+    rtt = math.nan
+    for name, runs in readings.items():
+        if not runs:
+            continue
+        n_unst = _unstable(runs)
+        all_unstable.append(n_unst == len(runs))
+        all_stable.append(n_unst == 0)
+        rtt = summarise(column(runs, "mean_rtt_s")).median
+        ratio = one_sided(paired(runs, pred), threshold=1.0, claimed="above")
+        ref = summarise(column(runs, "reference_rms_error_m"))
+        nums[name] = {"unstable": n_unst, "n": len(runs), "rss_ratio": ratio.median}
+        parts.append(
+            f"{name}: unstable in {n_unst}/{len(runs)} seeds at RTT {rtt * 1000:.0f} ms; RSS {ratio.text('.2f', '×')} "
+            f"that with the predictor; {ref.median * 1000:.1f} mm RMS from the reference"
+        )
+    below_margin = math.isfinite(rtt) and rtt < min(margins.nominal_s, margins.frozen_s)
+    if all(all_unstable):
         verdict = REPRODUCED
-    elif ratio.n and ratio.median >= 10:
+    elif all(all_stable) and below_margin:
+        verdict = NOT_SUPPORTED
+    elif any(all_unstable):
         verdict = PARTLY
     else:
-        verdict = NOT
-    ev = (
-        f"diverged in {div} of {len(nop)} seeds; RSS {summarise(_col(nop, 'rss')).text(unit=' m²')}; "
-        f"RSS ratio without/with predictor {ratio.text('.2f')}"
+        verdict = INCONCLUSIVE if not all(all_stable) else NOT
+    first = {
+        name: _first_unstable_rtt(rows, exp)
+        for name, exp in (("paper's reading", "delay-no-predictor"), ("delayed LQR", "delay-delayed-lqr"))
+    }
+    onset = "; ".join(
+        f"{name} unstable in most seeds from RTT {v * 1000:.0f} ms"
+        if v is not None
+        else f"{name} stable over the whole sweep"
+        for name, v in first.items()
     )
-    return Claim(
-        "no-predictor", paper, crit, verdict, ev, {"diverged": div, "n": len(nop), "ratio": ratio.median}
+    reason = (
+        f"the stated plant's loop without predictor has an analytic delay margin of {margins.nominal_s * 1000:.0f} ms "
+        f"round trip with the nominal parameters and {margins.frozen_s * 1000:.0f} ms at the schedule's worst frozen "
+        f"parameters, longer than the {rtt * 1000:.0f} ms here, so it is stable there as theory says; across the delay "
+        f"sweep, {onset}. The plant was not changed to force the claim."
     )
+    ev = "; ".join(parts) + (f". Reason: {reason}" if verdict == NOT_SUPPORTED else f". {onset}")
+    return Claim("no-predictor", paper, crit, verdict, ev, nums)
 
 
 def _delay(rows: Sequence[dict[str, Any]], experiment: str = "delay") -> Claim:
     paper = "The error increases with increasing delay, quite drastically at higher delays."
-    crit = "the median RSS rises at every step of the base delay (reproduced), and its rise over the last step exceeds that over the first (steep at the high end)"
+    crit = (
+        "every step of the base delay raises the RSS (paired ratio of consecutive steps above 1), and the rise over the "
+        "last step exceeds that over the first (paired difference of the two rises above 0); reproduced if all hold"
+    )
     g = group(rows, experiment)
     if len(g) < 3:
         return Claim(experiment, paper, crit, MISSING, "")
     xs = sorted(g)
-    meds = [summarise(_col(g[x], "rss")).median for x in xs]
-    rtts = [summarise(_col(g[x], "mean_rtt_s")).median for x in xs]
-    div = [sum(bool(r["diverged"]) for r in g[x]) for x in xs]
-    rising = all(b > a for a, b in itertools.pairwise(meds))
-    steep = (meds[-1] - meds[-2]) > (meds[1] - meds[0])
-    verdict = REPRODUCED if rising and steep else PARTLY if (rising or meds[-1] > meds[0]) else NOT
+    meds = [summarise(column(g[x], "rss")).median for x in xs]
+    rtts = [summarise(column(g[x], "mean_rtt_s")).median for x in xs]
+    steps = [one_sided(paired(g[b], g[a]), threshold=1.0, claimed="above") for a, b in itertools.pairwise(xs)]
+    rise = {x: {int(r["seed"]): float(r["rss"]) for r in g[x] if r.get("rss") is not None} for x in xs}
+    seeds = set.intersection(*(set(v) for v in rise.values()))
+    steep_vals = [
+        (rise[xs[-1]][s] - rise[xs[-2]][s]) - (rise[xs[1]][s] - rise[xs[0]][s]) for s in sorted(seeds)
+    ]
+    steep = one_sided(steep_vals, threshold=0.0, claimed="above")
+    unst = [_unstable(g[x]) for x in xs]
     pts = ", ".join(
-        f"{x * 1000:.0f} ms (RTT {r * 1000:.0f} ms): {m:.3g}" + (f" [{d} diverged]" if d else "")
-        for x, r, m, d in zip(xs, rtts, meds, div, strict=True)
+        f"{x * 1000:.0f} ms (RTT {r * 1000:.0f} ms): {m:.3g}" + (f" [{u} unstable]" if u else "")
+        for x, r, m, u in zip(xs, rtts, meds, unst, strict=True)
     )
-    ev = f"median RSS by base delay each way — {pts}; rising at every step: {'yes' if rising else 'no'}; last step {'steeper' if steep else 'not steeper'} than the first"
+    rising = combine([t.verdict for t in steps])
+    ev = (
+        f"median RSS by base delay each way — {pts}; each step raises it: {rising} "
+        f"(step ratios {', '.join(f'×{t.median:.2f} [{t.verdict}]' for t in steps)}); last rise minus first "
+        f"{steep.text('.3g')} — {steep.verdict}"
+    )
+    verdict = combine([*(t.verdict for t in steps), steep.verdict])
     return Claim(experiment, paper, crit, verdict, ev, {"delay_s": xs, "rss": meds})
 
 
 def _bandwidth(rows: Sequence[dict[str, Any]], experiment: str = "margin", key: str = "bandwidth") -> Claim:
     paper = "The bandwidth grows linearly with the delay margin."
-    crit = "a straight line fits the median outgoing bandwidth against M with R² > 0.999"
+    crit = "a straight line fits the median outgoing bandwidth against M with R² > 0.999 (the bandwidth does not vary over seeds without loss)"
     g = group(rows, experiment)
     if len(g) < 3:
         return Claim(key, paper, crit, MISSING, "")
     xs = np.array(sorted(g), dtype=float)
-    ys = np.array([summarise(_col(g[x], "controller_bytes_per_s")).median for x in xs])
+    ys = np.array([summarise(column(g[x], "controller_bytes_per_s")).median for x in xs])
     slope, icpt = np.polyfit(xs, ys, 1)
     pred = slope * xs + icpt
     r2 = 1 - float(np.sum((ys - pred) ** 2)) / float(np.sum((ys - ys.mean()) ** 2))
@@ -185,174 +256,306 @@ def _bandwidth(rows: Sequence[dict[str, Any]], experiment: str = "margin", key: 
     return Claim(key, paper, crit, verdict, ev, {"slope": float(slope), "intercept": float(icpt), "r2": r2})
 
 
+_MARGIN_SCENARIOS = {
+    "margin": "the base scenario (every state packet answered)",
+    "margin-every": "a controller that answers every 8th state packet",
+    "margin-bursty": "bursty loss (Gilbert-Elliott, 20 % each way in bursts of 10)",
+    "rt-margin": "real time over the testbed",
+}
+
+
 def _margin(rows: Sequence[dict[str, Any]], experiment: str = "margin") -> Claim:
-    paper = "Performance increases with the delay margin, with quickly diminishing returns."
-    crit = "median RSS at the largest M below that at M = 1, and the improvement up to the middle of the range larger than the improvement beyond it (diminishing returns)"
+    scenario = _MARGIN_SCENARIOS.get(experiment, experiment)
+    paper = f"Performance increases with the delay margin, with quickly diminishing returns — {scenario}."
+    crit = (
+        "the RSS at M = 1 exceeds that at the largest M (paired ratio above 1), and the gain from M = 1 to the middle "
+        "of the range exceeds the gain beyond it (paired difference of the two gains above 0); reproduced if both hold"
+    )
     g = group(rows, experiment)
     if len(g) < 3:
         return Claim(experiment, paper, crit, MISSING, "")
     xs = sorted(g)
-    meds = [summarise(_col(g[x], "rss")).median for x in xs]
+    meds = [summarise(column(g[x], "rss")).median for x in xs]
     mid = len(xs) // 2
-    first, second = meds[0] - meds[mid], meds[mid] - meds[-1]
-    improves = meds[-1] < meds[0]
-    diminishing = first > second
-    verdict = REPRODUCED if improves and diminishing else PARTLY if improves else NOT
+    improves = one_sided(paired(g[xs[0]], g[xs[-1]]), threshold=1.0, claimed="above")
+    r = {
+        x: {int(q["seed"]): float(q["rss"]) for q in g[x] if q.get("rss") is not None}
+        for x in (xs[0], xs[mid], xs[-1])
+    }
+    seeds = set(r[xs[0]]) & set(r[xs[mid]]) & set(r[xs[-1]])
+    dim = one_sided(
+        [(r[xs[0]][s] - r[xs[mid]][s]) - (r[xs[mid]][s] - r[xs[-1]][s]) for s in sorted(seeds)],
+        threshold=0.0,
+        claimed="above",
+    )
+    unst = sum(_unstable(g[x]) for x in xs)
     pts = ", ".join(f"M={int(x)}: {m:.3g}" for x, m in zip(xs, meds, strict=True))
-    ev = f"median RSS {pts}; gain M={int(xs[0])}→{int(xs[mid])}: {first:.3g}, M={int(xs[mid])}→{int(xs[-1])}: {second:.3g}"
-    return Claim(experiment, paper, crit, verdict, ev, {"margin": xs, "rss": meds})
+    ev = (
+        f"median RSS {pts}; RSS(M={int(xs[0])}) / RSS(M={int(xs[-1])}) {improves.text('.3f', '×')} — {improves.verdict}; "
+        f"gain M={int(xs[0])}→{int(xs[mid])} minus gain M={int(xs[mid])}→{int(xs[-1])}: {dim.text('.3g')} — {dim.verdict}"
+        + (f"; {unst} unstable runs" if unst else "")
+    )
+    return Claim(
+        experiment, paper, crit, combine([improves.verdict, dim.verdict]), ev, {"margin": xs, "rss": meds}
+    )
 
 
 def _loss(rows: Sequence[dict[str, Any]], experiment: str = "loss") -> Claim:
     paper = "The system is robust against packet loss up to 25 % each way (56.25 % of round trips); RSS changes little."
-    crit = "no divergence at any loss rate up to 25 %, and median RSS at 25 % at most twice that at 0 % (reproduced); bounded but more than twice: partly"
+    crit = "no unstable run at any loss rate up to 25 %, and the paired ratio of RSS at 25 % to RSS at 0 % below 2; not reproduced if a run is unstable"
     g = group(rows, experiment)
     if 0.0 not in g:
         return Claim(experiment, paper, crit, MISSING, "")
     xs = sorted(g)
-    meds = {x: summarise(_col(g[x], "rss")).median for x in xs}
+    meds = {x: summarise(column(g[x], "rss")).median for x in xs}
     upto = [x for x in xs if x <= 0.25 + 1e-9]
-    div = {x: sum(bool(r["diverged"]) for r in g[x]) for x in xs}
-    stable = all(div[x] == 0 for x in upto)
+    unst = {x: _unstable(g[x]) for x in xs}
     top = max(upto)
-    ratio = meds[top] / meds[0.0] if meds[0.0] > 0 else math.inf
-    verdict = REPRODUCED if stable and ratio <= 2 else PARTLY if stable else NOT
-    pts = ", ".join(f"{x:.0%}: {meds[x]:.3g}" + (f" [{div[x]} diverged]" if div[x] else "") for x in xs)
-    ev = f"median RSS by loss each way — {pts}; RSS at {top:.0%} is {ratio:.2f}× that at 0 %"
+    ratio = one_sided(paired(g[top], g[0.0]), threshold=2.0, claimed="below")
+    stable = all(unst[x] == 0 for x in upto)
+    verdict = ratio.verdict if stable else NOT
+    pts = ", ".join(f"{x:.0%}: {meds[x]:.3g}" + (f" [{unst[x]} unstable]" if unst[x] else "") for x in xs)
+    ev = f"median RSS by loss each way — {pts}; RSS at {top:.0%} / at 0 %: {ratio.text('.2f', '×')}"
     return Claim(
-        experiment, paper, crit, verdict, ev, {"loss": xs, "rss": [meds[x] for x in xs], "ratio_25": ratio}
+        experiment,
+        paper,
+        crit,
+        verdict,
+        ev,
+        {"loss": xs, "rss": [meds[x] for x in xs], "ratio_25": ratio.median},
     )
 
 
 def _features(rows: Sequence[dict[str, Any]]) -> Claim:
     paper = "Each of useIntegrator, useOldControl and useEstimator improves performance."
-    crit = "per feature, the paired RSS ratio (feature off / all on, same seed) has a median above 1; reproduced if so for all three"
+    crit = "per feature, the paired RSS ratio (feature off / all on, same seed) lies above 1; reproduced if so for all three"
     g = group(rows, "features")
     if "all on" not in g:
         return Claim("features", paper, crit, MISSING, "")
-    base = _by_seed(g["all on"])
-    parts, helps = [], 0
+    parts, verdicts = [], []
     nums: dict[str, Any] = {}
     for label in ("no integrator", "no old control", "no estimator"):
-        off = _by_seed(g.get(label, []))
-        ratios = [off[s] / base[s] for s in off if s in base and base[s] > 0]
-        sm = summarise(ratios)
-        wins = sum(r > 1 for r in ratios)
-        ok = sm.n > 0 and sm.median > 1
-        helps += ok
-        nums[label] = sm.median
-        parts.append(f"{label}: RSS ×{sm.text('.3f')}, worse in {wins}/{len(ratios)} seeds")
-    verdict = REPRODUCED if helps == 3 else PARTLY if helps else NOT
-    return Claim("features", paper, crit, verdict, "; ".join(parts), nums)
+        test = one_sided(paired(g.get(label, []), g["all on"]), threshold=1.0, claimed="above")
+        verdicts.append(test.verdict)
+        nums[label] = {"ratio": test.median, "ci": [test.ci_low, test.ci_high], "verdict": test.verdict}
+        parts.append(f"{label}: RSS {test.text('.3f', '×')} — {test.verdict}")
+    return Claim("features", paper, crit, combine(verdicts), "; ".join(parts), nums)
 
 
-def evaluate_claims(rows: Sequence[dict[str, Any]], *, amplitude: float) -> list[Claim]:
-    """Every claim of the paper's offline experiments, in report order."""
+def evaluate_claims(rows: Sequence[dict[str, Any]], base: Config | None = None) -> list[Claim]:
+    """Every claim of the paper's offline experiments, in report order (``base``: the plan's
+    base config, for the amplitude and the analytic margins; the defaults if None)."""
+    cfg = base if base is not None else Config()
+    margins = margins_of(cfg)
     return [
         _estimator(rows),
-        _predictor(rows, amplitude),
-        _no_predictor(rows),
+        _predictor(rows, cfg.reference.amplitude_m),
+        _no_predictor(rows, margins),
         _delay(rows),
         _bandwidth(rows),
         _margin(rows),
+        _margin(rows, "margin-every"),
+        _margin(rows, "margin-bursty"),
         _loss(rows),
         _features(rows),
     ]
 
 
-def beyond_findings(
-    rows: Sequence[dict[str, Any]], *, amplitude: float, delay_margin_s: float
-) -> list[Claim]:
-    """What the experiments beyond the paper show, in the same form as the claims."""
-    out: list[Claim] = []
-    g = group(rows, "estimators")
-    if g:
-        labels = list(g)
-        base = _by_seed(g[labels[0]])
-        parts = []
-        nums: dict[str, Any] = {}
-        for lab in labels:
-            rss = summarise(_col(g[lab], "rss"))
-            ratios = [base[s_] / v for s_, v in _by_seed(g[lab]).items() if s_ in base and v > 0]
-            fac = summarise(ratios)
-            rel = math.sqrt(rss.median) / amplitude if rss.n else math.nan
-            nums[lab] = {"rss": rss.median, "factor": fac.median, "relative_rms": rel}
-            parts.append(
-                f"{lab}: RSS {rss.text(unit=' m²')}, {fac.median:.1f}× better than the paper's, RMS deviation {rel:.1%} of the amplitude"
-            )
-        best = nums[labels[-1]]
-        verdict = REPRODUCED if best["relative_rms"] <= 0.1 else NOT
-        out.append(
-            Claim(
-                "long-baseline estimator",
-                "Beyond the paper: regressing over 25 ticks instead of one removes the sensor noise's bias and most of its variance, and a shorter memory follows the drifting parameters; the predictor is then close to the ideal.",
-                "as claim 2: RMS deviation at most 10 % of the amplitude with the 25-tick, λ 0.98 estimator",
-                verdict,
-                "; ".join(parts),
-                nums,
-            )
-        )
-    m = _margin(rows, "margin-improved")
-    if m.verdict != MISSING:
-        m.paper = "Beyond the paper: with the long-baseline estimator, does a larger delay margin pay off?"
-        out.append(m)
-    g = group(rows, "arm")
-    if g:
-        parts = []
-        nums = {}
-        for lab, runs in g.items():
-            rss = summarise(_col(runs, "rss"))
-            rel = math.sqrt(rss.median) / amplitude if rss.n else math.nan
-            axes = [summarise(_col(runs, f"rss_axes_{i}")).median for i in range(3)]
-            nums[lab] = {"rss": rss.median, "relative_rms": rel, "rss_axes": axes}
-            ax_txt = ", ".join(f"{a}: {v:.3g}" for a, v in zip("xyz", axes, strict=True))
-            parts.append(
-                f"{lab}: RSS {rss.text(unit=' m²')} (per axis {ax_txt}), RMS deviation {rel:.1%} of the 0.1 m radius"
-            )
-        best = min(v["relative_rms"] for v in nums.values())
-        out.append(
-            Claim(
-                "arm",
-                "Beyond the paper's one-axis model: the UR5 in MuJoCo, Cartesian accelerations turned into joint motion on site, tracks a 0.1 m circle through the same network, one NPC per axis.",
-                "RMS 3-D deviation from the arm's ideal at most 10 % of the radius (best estimator)",
-                REPRODUCED if best <= 0.1 else NOT,
-                "; ".join(parts),
-                nums,
-            )
-        )
-    g = group(rows, "delay-no-predictor")
-    if g:
-        xs = sorted(g)
-        parts = []
-        below_ok, above_ok, n_above = True, True, 0
-        for x in xs:
-            rtt = summarise(_col(g[x], "mean_rtt_s")).median
-            div = sum(bool(r["diverged"]) for r in g[x])
-            if rtt < 0.8 * delay_margin_s and div:
-                below_ok = False
-            if rtt > 1.25 * delay_margin_s:
-                n_above += 1
-                above_ok &= div * 2 > len(g[x])
-            parts.append(
-                f"RTT {rtt * 1000:.0f} ms: {div}/{len(g[x])} diverged, RSS {summarise(_col(g[x], 'rss')).median:.3g}"
-            )
-        pred = {**group(rows, "delay"), **group(rows, "delay-long")}
-        pred_div = sum(bool(r["diverged"]) for v in pred.values() for r in v)
+# --------------------------------------------------------------------------- beyond the paper
+
+
+def _lambda_finding(rows: Sequence[dict[str, Any]], shared: float) -> Claim | None:
+    g = group(rows, "lambda")
+    if len(g) < 3:
+        return None
+    lams = sorted(g)
+    best: dict[str, float] = {}
+    parts = []
+    for i, name in enumerate(_PARAMS):
+        errs = [summarise(column(g[lam], f"theta_rms_error_{i}")).median for lam in lams]
+        best[name] = lams[int(np.nanargmin(errs))]
+        parts.append(f"{name} best at λ {best[name]:g} (RMS error {min(errs):.3g})")
+    rss = [summarise(column(g[lam], "rss")).median for lam in lams]
+    best_rss = lams[int(np.nanargmin(rss))]
+    near = min(best.values()) <= shared <= max(best.values())
+    at_shared = g.get(shared)
+    cost = one_sided(paired(at_shared, g[best_rss]), threshold=1.0, claimed="above") if at_shared else None
+    parts.append(f"RSS best at λ {best_rss:g} ({min(rss):.3g})")
+    if cost is not None and best_rss != shared:
+        parts.append(f"at the shared λ {shared:g} RSS is {cost.text('.3f', '×')} that at its best")
+    long_g = group(rows, "lambda-long")
+    if long_g:
+        lr = [summarise(column(long_g[lam], "rss")).median for lam in sorted(long_g)]
         parts.append(
-            f"with the predictor, {pred_div} of {sum(len(v) for v in pred.values())} runs diverged over the same delays"
+            f"with the 25-tick regression RSS is best at λ {sorted(long_g)[int(np.nanargmin(lr))]:g} ({min(lr):.3g})"
         )
-        verdict = REPRODUCED if below_ok and above_ok and n_above else PARTLY if below_ok else NOT
-        out.append(
-            Claim(
-                "no-predictor across delay",
-                f"Beyond the paper: the loop without predictor is close to the plain delayed LQR loop, whose delay margin (phase margin / crossover) is {delay_margin_s * 1000:.0f} ms of round trip; it should stay bounded well below that RTT and fail well above it, while the predictor keeps the loop stable.",
-                "no divergence for mean RTTs below 0.8 × the delay margin, divergence in most seeds above 1.25 × it",
-                verdict,
-                "; ".join(parts),
-                {"delay_margin_s": delay_margin_s},
+    return Claim(
+        "lambda",
+        f"The paper tunes one shared forgetting factor near the parameters' own optimal ones (here λ = {shared:g}).",
+        "the shared λ lies between the smallest and the largest of the per-parameter best λ (each the λ of least median RMS error)",
+        REPRODUCED if near else NOT,
+        "; ".join(parts),
+        {"best": best, "best_rss": best_rss},
+    )
+
+
+def _estimators_finding(rows: Sequence[dict[str, Any]]) -> Claim | None:
+    g = group(rows, "estimators")
+    if len(g) < 2:
+        return None
+    pairs = (
+        ("1 tick (paper)", "25 ticks", "at the default noise"),
+        (
+            "1 tick, 1 cm/s velocity noise",
+            "25 ticks, 1 cm/s velocity noise",
+            "with tenfold velocity noise (1 cm/s)",
+        ),
+    )
+    parts, verdicts = [], []
+    for one, many, where in pairs:
+        if one not in g or many not in g:
+            continue
+        test = one_sided(paired(g[one], g[many]), threshold=1.0, claimed="above")
+        verdicts.append(test.verdict)
+        parts.append(
+            f"{where}: RSS {summarise(column(g[one], 'rss')).median:.3g} (1 tick) against "
+            f"{summarise(column(g[many], 'rss')).median:.3g} (25 ticks), ratio {test.text('.2f', '×')} — {test.verdict}"
+        )
+    return Claim(
+        "long-baseline estimator",
+        "Beyond the paper: regressing over 25 ticks instead of one cancels the sensor noise shared by the regressor and the target (errors in variables), which matters when the velocity is noisy.",
+        "per noise level, the paired ratio RSS(1 tick) / RSS(25 ticks) lies above 1",
+        combine(verdicts),
+        "; ".join(parts),
+    )
+
+
+def _no_predictor_sweep(rows: Sequence[dict[str, Any]], margins: Margins) -> Claim | None:
+    sweeps = {"paper's reading": "delay-no-predictor", "delayed LQR": "delay-delayed-lqr"}
+    if not any(group(rows, e) for e in sweeps.values()):
+        return None
+    lo, hi = 0.8 * min(margins.nominal_s, margins.frozen_s), 1.25 * max(margins.nominal_s, margins.frozen_s)
+    parts, ok = [], []
+    for name, exp in sweeps.items():
+        g = group(rows, exp)
+        if not g:
+            continue
+        pts = []
+        for x in sorted(g):
+            rtt = summarise(column(g[x], "mean_rtt_s")).median
+            u = _unstable(g[x])
+            if rtt < lo:
+                ok.append(u == 0)
+            elif rtt > hi:
+                ok.append(u == len(g[x]))
+            pts.append(f"RTT {rtt * 1000:.0f} ms: {u}/{len(g[x])} unstable")
+        parts.append(f"{name}: " + ", ".join(pts))
+    pred = {**group(rows, "delay"), **group(rows, "delay-long")}
+    pred_unst = sum(_unstable(v) for v in pred.values())
+    parts.append(
+        f"with the predictor {pred_unst} of {sum(len(v) for v in pred.values())} runs were unstable over the same delays"
+    )
+    return Claim(
+        "no-predictor across delay",
+        f"Beyond the paper: the loop without predictor is stable below its analytic delay margin ({margins.nominal_s * 1000:.0f} ms nominal, {margins.frozen_s * 1000:.0f} ms at the schedule's worst frozen parameters) and unstable well above it, in both readings; the predictor keeps the loop stable.",
+        "every seed stable at mean RTTs below 0.8 × the smaller margin, every seed unstable above 1.25 × the larger; reproduced if so at every swept RTT outside that band",
+        (REPRODUCED if all(ok) else NOT) if ok else INCONCLUSIVE,
+        "; ".join(parts),
+    )
+
+
+def _gap_finding(rows: Sequence[dict[str, Any]]) -> Claim | None:
+    parts, found = [], {}
+    for exp, what in (
+        ("gap-delay", "extra delay each way"),
+        ("gap-jitter", "extra jitter (sum-of-sines variation) each way"),
+    ):
+        g = group(rows, exp)
+        if 0.0 not in g or len(g) < 2:
+            continue
+        xs = sorted(g)
+        ratios = [one_sided(paired(g[x], g[0.0]), threshold=2.0, claimed="above") for x in xs]
+        meds = [t.median for t in ratios]
+        cross = None
+        for (x0, m0), (x1, m1) in itertools.pairwise(zip(xs, meds, strict=True)):
+            if m0 < 2.0 <= m1:
+                cross = x0 + (2.0 - m0) * (x1 - x0) / (m1 - m0)
+                break
+        found[exp] = cross
+        pts = ", ".join(f"{x * 1000:.0f} ms: ×{m:.2f}" for x, m in zip(xs, meds, strict=True))
+        parts.append(
+            f"{what} — RSS relative to none: {pts}; "
+            + (
+                f"doubles at about {cross * 1000:.0f} ms"
+                if cross is not None
+                else f"does not double up to {xs[-1] * 1000:.0f} ms"
             )
         )
-    return out
+    if not parts:
+        return None
+    rt = [r for r in rows if str(r["experiment"]).startswith("rt-") and r.get("error") is None]
+    rt_ratio = summarise(column(rt, "rss_ratio"))
+    if rt_ratio.n:
+        parts.append(
+            f"the testbed's measured real-time / offline ratio in this store: {rt_ratio.text('.3f')}"
+        )
+    else:
+        parts.append(
+            "no real-time runs in this store (npcs reproduce --realtime adds the testbed's measured ratio)"
+        )
+    return Claim(
+        "what doubles RSS",
+        "Beyond the paper: the paper's real-time RSS was about twice its offline one. What a real-time path would have to add to the offline base (constant 125 ms each way, as the paper's real-time runs) to double the RSS.",
+        "the paired median ratio to the run with nothing added, interpolated to 2 (informational; no verdict)",
+        "measured",
+        "; ".join(parts),
+        {k: v for k, v in found.items()},
+    )
+
+
+def _arm_finding(rows: Sequence[dict[str, Any]], amplitude: float) -> Claim | None:
+    g = group(rows, "arm")
+    if not g:
+        return None
+    parts, nums = [], {}
+    for lab, runs in g.items():
+        rss = summarise(column(runs, "rss"))
+        rel = math.sqrt(rss.median) / amplitude if rss.n and amplitude > 0 else math.nan
+        axes = [summarise(column(runs, f"rss_axes_{i}")).median for i in range(3)]
+        ref = summarise(column(runs, "reference_rms_error_m"))
+        nums[lab] = {"rss": rss.median, "relative_rms": rel, "rss_axes": axes}
+        ax_txt = ", ".join(f"{a}: {v:.3g}" for a, v in zip("xyz", axes, strict=True))
+        parts.append(
+            f"{lab}: RSS {rss.text(unit=' m²')} (per axis {ax_txt}), RMS 3-D deviation {rel:.1%} of the "
+            f"{amplitude * 1000:.0f} mm radius; {ref.median * 1000:.1f} mm RMS from the reference"
+        )
+    test = one_sided(
+        [math.sqrt(v) / amplitude for runs in g.values() for v in column(runs, "rss")],
+        threshold=0.1,
+        claimed="below",
+    )
+    return Claim(
+        "arm",
+        "Beyond the paper's one-axis model: the UR5 in MuJoCo, Cartesian accelerations turned into joint motion on site, tracks a 0.1 m circle through the same network, one NPC per axis.",
+        "per run, the RMS 3-D deviation from the arm's ideal below 10 % of the radius",
+        test.verdict,
+        "; ".join(parts),
+        nums,
+    )
+
+
+def beyond_findings(rows: Sequence[dict[str, Any]], base: Config | None = None) -> list[Claim]:
+    """What the experiments beyond the paper show, in the same form as the claims."""
+    cfg = base if base is not None else Config()
+    margins = margins_of(cfg)
+    found = [
+        _lambda_finding(rows, cfg.controller.forgetting_factor),
+        _estimators_finding(rows),
+        _no_predictor_sweep(rows, margins),
+        _gap_finding(rows),
+        _arm_finding(rows, cfg.reference.amplitude_m),
+    ]
+    return [c for c in found if c is not None]
 
 
 def realtime_claims(rows: Sequence[dict[str, Any]]) -> list[Claim]:
@@ -367,8 +570,8 @@ def realtime_claims(rows: Sequence[dict[str, Any]]) -> list[Claim]:
         _loss(rows, "rt-loss"),
     ]
     ok = [r for r in rt if r.get("error") is None]
-    ratio = summarise(_col(ok, "rss_ratio"))
-    lat = summarise(_col(ok, "tick_lateness_p99_s"))
+    ratio = summarise(column(ok, "rss_ratio"))
+    lat = summarise(column(ok, "tick_lateness_p99_s"))
     near_two = ratio.n > 0 and 1.5 <= ratio.median <= 3.0
     if ratio.n:
         ev = f"real time / offline RSS {ratio.text('.3f')}; tick lateness p99 {lat.median * 1000:.3f} ms (median over runs)"
@@ -380,7 +583,7 @@ def realtime_claims(rows: Sequence[dict[str, Any]]) -> list[Claim]:
         Claim(
             "rt-vs-offline",
             "The real-time RSS was only about twice that of the offline version.",
-            "the median ratio of real-time RSS to the offline RSS of the same config and seed lies between 1.5 and 3 (issue 4's target for the implementation: at most 3)",
+            "the median ratio of real-time RSS to the offline RSS of the same config and seed lies between 1.5 and 3",
             REPRODUCED if near_two else NOT if ratio.n else MISSING,
             ev,
             {"ratio": ratio.median},

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import os
@@ -65,16 +66,14 @@ def _read_meta(out: Path) -> dict[str, Any]:
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from ..report.build import build_report
-    from .paper import FULL, QUICK, Scale, paper_plan
+    from .paper import FULL, QUICK, paper_plan
     from .runner import execute
     from .store import ResultStore
 
     _check_exec(args)
     scale = QUICK if args.quick else FULL
     if args.seeds is not None:
-        scale = Scale(
-            args.seeds, scale.delays_s, scale.margins, scale.losses, min(scale.arm_seeds, args.seeds)
-        )
+        scale = dataclasses.replace(scale, seeds=args.seeds, arm_seeds=min(scale.arm_seeds, args.seeds))
     base_cfg = load_config(args.config, args.overrides)  # validates the base before anything runs
     import importlib.util
 
@@ -130,8 +129,13 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         "seeds": str(scale.seeds),
         "runs": summary.line(),
     }
-    _write_meta(out, {**meta, "command": command, "amplitude": base_cfg.reference.amplitude_m})
-    claims, _ = build_report(out, command=command, meta=meta, amplitude=base_cfg.reference.amplitude_m)
+    _write_meta(out, {**meta, "command": command})
+    from ..config import config_to_toml
+    from ..report.build import BASE_CONFIG
+    from ..sim.store import atomic_write_text
+
+    atomic_write_text(out / BASE_CONFIG, config_to_toml(base_cfg))
+    claims, _ = build_report(out, command=command, meta=meta, base=base_cfg)
     print(summary.line(), file=sys.stderr)
     _print_claims(claims)
     print(f"report: {out / 'report.html'}  ({out / 'report.md'}, figures, {out / 'results.parquet'})")
@@ -172,10 +176,16 @@ def _run_realtime(specs: list[Any], store: Any, *, progress: bool | None) -> Any
             tb.down()
 
 
-def _print_claims(claims: list[Any]) -> None:
+def _print_claims(claims: list[Any], evidence_width: int = 100) -> None:
     width = max(len(c.key) for c in claims)
+    vwidth = max(len(c.verdict) for c in claims)
     for c in claims:
-        print(f"  {c.key:<{width}}  {c.verdict:<15} {c.evidence[:110]}")
+        ev = (
+            c.evidence
+            if len(c.evidence) <= evidence_width
+            else c.evidence[: evidence_width - 1].rstrip() + "…"
+        )
+        print(f"  {c.key:<{width}}  {c.verdict:<{vwidth}}  {ev}")
 
 
 def _parse_grid(items: list[str]) -> list[tuple[str, list[Any]]]:
@@ -276,9 +286,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
         print(sweep_report(out))
     else:
         shown = {k: str(v) for k, v in meta.items() if k in ("form", "seeds", "runs")}
-        claims, drawn = build_report(
-            out, command=meta.get("command"), meta=shown, amplitude=float(meta.get("amplitude", 0.1))
-        )
+        claims, drawn = build_report(out, command=meta.get("command"), meta=shown)
         _print_claims(claims)
         print(f"redrew {len(drawn)} figures and {out / 'report.html'}")
     return 0

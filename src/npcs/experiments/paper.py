@@ -15,12 +15,12 @@ from ..config import Config, load_config
 from .store import RunSpec
 
 __all__ = [
+    "ARM",
     "BEYOND",
     "ESTIMATORS",
     "EXPERIMENTS",
     "FEATURES",
     "FULL",
-    "IMPROVED",
     "QUICK",
     "Scale",
     "paper_plan",
@@ -34,6 +34,9 @@ class Scale:
     margins: tuple[int, ...]
     losses: tuple[float, ...]
     arm_seeds: int = 1
+    lambdas: tuple[float, ...] = (0.9, 0.95, 0.98, 0.99, 0.995, 0.999)
+    extra_delays_s: tuple[float, ...] = (0.0, 0.01, 0.025, 0.05, 0.1, 0.2)
+    extra_jitters_s: tuple[float, ...] = (0.0, 0.01, 0.025, 0.05, 0.1)
 
 
 QUICK = Scale(
@@ -50,18 +53,59 @@ FULL = Scale(
     arm_seeds=3,
 )
 
-EXPERIMENTS = ("estimator", "predictor", "no-predictor", "delay", "margin", "loss", "features")
-# beyond the paper: the long-baseline estimator, and where the loop without predictor fails
-BEYOND = ("estimators", "margin-improved", "delay-long", "delay-no-predictor")
+EXPERIMENTS = (
+    "estimator",
+    "predictor",
+    "no-predictor",
+    "no-predictor-delayed",
+    "delay",
+    "margin",
+    "margin-every",
+    "margin-bursty",
+    "loss",
+    "features",
+)
+# beyond the paper: the forgetting factor, the long-baseline estimator, where the loop without
+# predictor fails (both readings), and what extra delay or jitter doubles the RSS
+BEYOND = (
+    "lambda",
+    "lambda-long",
+    "estimators",
+    "delay-long",
+    "delay-no-predictor",
+    "delay-delayed-lqr",
+    "gap-delay",
+    "gap-jitter",
+)
 ARM = "arm"  # the UR5 in MuJoCo, a 0.1 m circle in 3-D (needs the [robot] extra)
 LONG_DELAYS_S = (0.25, 0.3)  # past the paper's range: RTTs of 0.5 and 0.6 s
 
-IMPROVED: tuple[str, ...] = ("controller.estimator_baseline_ticks=25", "controller.forgetting_factor=0.98")
+DELAYED_LQR: tuple[str, ...] = ("controller.use_predictor=false", "controller.without_predictor=delayed_lqr")
+ANSWER_EVERY = 8
+"""The margin scenario of a controller that answers every 8th state packet (one per 64 ms)."""
+BURSTY: tuple[str, ...] = (
+    "network.forward.loss.kind=gilbert",
+    "network.forward.loss.rate=0.2",
+    "network.forward.loss.mean_burst=10",
+    "network.feedback.loss.kind=gilbert",
+    "network.feedback.loss.rate=0.2",
+    "network.feedback.loss.mean_burst=10",
+)
+"""The margin scenario of bursty loss: Gilbert-Elliott, 20 % each way in bursts of 10 packets."""
+VELOCITY_NOISE = "plant.noise_std=[0.001, 0.01]"
+"""Tenfold velocity noise (1 cm/s), where the one-tick regression's errors-in-variables bias shows."""
 ESTIMATORS: dict[str, tuple[str, ...]] = {
-    "paper (1 tick, λ 0.999)": (),
-    "25 ticks, λ 0.999": ("controller.estimator_baseline_ticks=25",),
-    "25 ticks, λ 0.98": IMPROVED,
+    "1 tick (paper)": (),
+    "25 ticks": ("controller.estimator_baseline_ticks=25",),
+    "1 tick, 1 cm/s velocity noise": (VELOCITY_NOISE,),
+    "25 ticks, 1 cm/s velocity noise": (VELOCITY_NOISE, "controller.estimator_baseline_ticks=25"),
 }
+LONG_BASELINE: tuple[str, ...] = ("controller.estimator_baseline_ticks=25",)
+GAP_BASE: tuple[str, ...] = (
+    "network.forward.delay.kind=constant",
+    "network.feedback.delay.kind=constant",
+)
+"""The paper's real-time runs: a constant 125 ms each way; the gap experiments add to it."""
 
 # ablations: label -> overrides (every feature on is the paper's configuration)
 FEATURES: dict[str, tuple[str, ...]] = {
@@ -81,6 +125,11 @@ def _both(key: str, value: Any) -> list[str]:
     return [f"network.forward.{key}={value}", f"network.feedback.{key}={value}"]
 
 
+def _delay(d: float, ratio: float = 0.8) -> list[str]:
+    """Base delay ``d`` each way with a variation proportional to it (100 ms at 125 ms)."""
+    return _both("delay.base_s", d) + _both("delay.variation_s", round(ratio * d, 6))
+
+
 def paper_plan(
     scale: Scale,
     *,
@@ -91,7 +140,6 @@ def paper_plan(
 ) -> list[RunSpec]:
     """All runs of the offline experiments, in report order (``arm``: include the UR5 runs)."""
     base = list(overrides or [])
-    ratio = 0.8  # variation proportional to the base delay: 100 ms at 125 ms, as in the paper
     specs: list[RunSpec] = []
 
     def add(
@@ -105,40 +153,55 @@ def paper_plan(
         first = seed == first_seed
         add("estimator", "time", "base", [], seed, trace=first)
         add("predictor", "time", "base", [], seed, trace=first)
-        add("no-predictor", "time", "no predictor", ["controller.use_predictor=false"], seed, trace=first)
+        add("no-predictor", "time", "paper's reading", ["controller.use_predictor=false"], seed, trace=first)
+        add("no-predictor-delayed", "time", "delayed LQR", list(DELAYED_LQR), seed, trace=first)
         for d in scale.delays_s:
-            extra = _both("delay.base_s", d) + _both("delay.variation_s", round(ratio * d, 6))
-            add("delay", "base_delay_s", d, extra, seed)
+            add("delay", "base_delay_s", d, _delay(d), seed)
         for m in scale.margins:
             add("margin", "delay_margin", m, [f"controller.delay_margin={m}"], seed)
+            every = [f"controller.answer_every={ANSWER_EVERY}", f"controller.delay_margin={m}"]
+            add("margin-every", "delay_margin", m, every, seed)
+            add("margin-bursty", "delay_margin", m, [*BURSTY, f"controller.delay_margin={m}"], seed)
         for p in scale.losses:
             extra = _both("loss.kind", "bernoulli") + _both("loss.rate", p) if p > 0 else []
             add("loss", "loss_rate", p, extra, seed)
         for label, extra_f in FEATURES.items():
             add("features", "features", label, list(extra_f), seed)
         # beyond the paper
-        for label, extra_e in ESTIMATORS.items():
+        for lam in scale.lambdas:
+            add("lambda", "forgetting_factor", lam, [f"controller.forgetting_factor={lam}"], seed)
             add(
-                "estimators",
-                "estimator",
-                label,
-                list(extra_e),
+                "lambda-long",
+                "forgetting_factor",
+                lam,
+                [*LONG_BASELINE, f"controller.forgetting_factor={lam}"],
                 seed,
-                trace=first and label == "25 ticks, λ 0.98",
             )
-        for m in scale.margins:
-            add("margin-improved", "delay_margin", m, [*IMPROVED, f"controller.delay_margin={m}"], seed)
+        for label, extra_e in ESTIMATORS.items():
+            add("estimators", "estimator", label, list(extra_e), seed)
         for d in LONG_DELAYS_S:
-            extra = _both("delay.base_s", d) + _both("delay.variation_s", round(ratio * d, 6))
-            add("delay-long", "base_delay_s", d, extra, seed)
+            add("delay-long", "base_delay_s", d, _delay(d), seed)
         for d in (*scale.delays_s, *LONG_DELAYS_S):
-            extra = _both("delay.base_s", d) + _both("delay.variation_s", round(ratio * d, 6))
-            add("delay-no-predictor", "base_delay_s", d, [*extra, "controller.use_predictor=false"], seed)
+            add("delay-no-predictor", "base_delay_s", d, [*_delay(d), "controller.use_predictor=false"], seed)
+            add("delay-delayed-lqr", "base_delay_s", d, [*_delay(d), *DELAYED_LQR], seed)
+        for e in scale.extra_delays_s:
+            add(
+                "gap-delay",
+                "extra_delay_s",
+                e,
+                [*GAP_BASE, *_both("delay.base_s", round(0.125 + e, 6))],
+                seed,
+            )
+        for j in scale.extra_jitters_s:
+            jitter = (
+                ["network.forward.delay.kind=sines", "network.feedback.delay.kind=sines"] if j > 0 else []
+            )
+            add("gap-jitter", "extra_jitter_s", j, [*GAP_BASE, *jitter, *_both("delay.variation_s", j)], seed)
     if arm:
         for seed in range(first_seed, first_seed + scale.arm_seeds):
             first = seed == first_seed
-            add(ARM, "estimator", "paper estimator", ["plant.kind=ur5"], seed, trace=first)
-            add(ARM, "estimator", "25 ticks, λ 0.98", ["plant.kind=ur5", *IMPROVED], seed, trace=first)
+            add(ARM, "estimator", "1 tick (paper)", ["plant.kind=ur5"], seed, trace=first)
+            add(ARM, "estimator", "25 ticks", ["plant.kind=ur5", *LONG_BASELINE], seed, trace=first)
     return specs
 
 

@@ -10,22 +10,57 @@ from typing import Any
 
 import numpy as np
 
-from ..control.lqr import axis_lqr_gain, delay_margin_s
-from ..experiments.claims import Claim, beyond_findings, evaluate_claims, group, realtime_claims, summarise
+from ..config import Config
+from ..experiments.claims import Claim, beyond_findings, evaluate_claims, margins_of, realtime_claims
+from ..experiments.stats import FULL_SEEDS, column, group, summarise
 from ..experiments.store import read_table
 from ..sim.store import read_trace
 from .figures import FIGURES, draw_all
 from .page import Page
 
-__all__ = ["build_report"]
+__all__ = ["build_report", "BASE_CONFIG"]
+
+BASE_CONFIG = "base_config.toml"
+"""The plan's base config, kept beside the results so that ``npcs plot`` redraws the same report."""
+
+
+def _ms(v: float) -> str:
+    return f"{v * 1000:.0f} ms"
+
 
 _EXPERIMENT_PARAM = {
-    "delay": ("base delay each way", lambda v: f"{v * 1000:.0f} ms"),
-    "delay-no-predictor": ("base delay each way", lambda v: f"{v * 1000:.0f} ms"),
+    "delay": ("base delay each way", _ms),
+    "delay-long": ("base delay each way", _ms),
+    "delay-no-predictor": ("base delay each way", _ms),
+    "delay-delayed-lqr": ("base delay each way", _ms),
     "margin": ("delay margin M", lambda v: f"{v:.0f}"),
-    "margin-improved": ("delay margin M", lambda v: f"{v:.0f}"),
+    "margin-every": ("delay margin M", lambda v: f"{v:.0f}"),
+    "margin-bursty": ("delay margin M", lambda v: f"{v:.0f}"),
     "loss": ("loss each way", lambda v: f"{v:.0%}"),
+    "lambda": ("forgetting factor λ", lambda v: f"{v:g}"),
+    "lambda-long": ("forgetting factor λ", lambda v: f"{v:g}"),
+    "gap-delay": ("extra delay each way", _ms),
+    "gap-jitter": ("extra jitter each way", _ms),
 }
+_TABLES = (
+    ("predictor", "With the predictor"),
+    ("no-predictor", "Without the predictor, the paper's reading"),
+    ("no-predictor-delayed", "Without the predictor, the plain delayed LQR"),
+    ("delay", "Base delay, with the predictor"),
+    ("delay-long", "Longer delays, with the predictor"),
+    ("delay-no-predictor", "Base delay without the predictor, the paper's reading"),
+    ("delay-delayed-lqr", "Base delay without the predictor, the plain delayed LQR"),
+    ("margin", "Delay margin, base scenario"),
+    ("margin-every", "Delay margin, a controller answering every 8th state packet"),
+    ("margin-bursty", "Delay margin, bursty Gilbert-Elliott loss"),
+    ("loss", "Bernoulli loss each way"),
+    ("features", "Feature ablations"),
+    ("lambda", "Forgetting factor, 1-tick regression"),
+    ("lambda-long", "Forgetting factor, 25-tick regression"),
+    ("estimators", "Estimator regression baseline"),
+    ("gap-delay", "Extra constant delay on the real-time base"),
+    ("gap-jitter", "Extra jitter on the real-time base"),
+)
 
 
 def _fmt(v: Any, spec: str = ".3g") -> str:
@@ -35,23 +70,34 @@ def _fmt(v: Any, spec: str = ".3g") -> str:
 def _experiment_table(rows: Sequence[dict[str, Any]], experiment: str) -> tuple[list[str], list[list[str]]]:
     g = group(rows, experiment)
     name, show = _EXPERIMENT_PARAM.get(experiment, ("configuration", str))
-    header = [name, "seeds", "RSS median [m²]", "RSS IQR", "mean RTT [ms]", "controller [B/s]", "diverged"]
+    header = [
+        name,
+        "seeds",
+        "RSS median [m²]",
+        "RSS IQR",
+        "mean RTT [ms]",
+        "to reference [mm RMS]",
+        "controller [B/s]",
+        "unstable",
+    ]
     body = []
     for key in sorted(g) if all(isinstance(k, (int, float)) for k in g) else g:
         runs = g[key]
-        rss = summarise([r["rss"] for r in runs if r.get("rss") is not None])
-        rtt = summarise([r["mean_rtt_s"] for r in runs if r.get("mean_rtt_s") is not None])
-        bw = summarise([r["controller_bytes_per_s"] for r in runs])
-        div = sum(bool(r["diverged"]) for r in runs)
+        rss = summarise(column(runs, "rss"))
+        rtt = summarise(column(runs, "mean_rtt_s"))
+        ref = summarise(column(runs, "reference_rms_error_m"))
+        bw = summarise(column(runs, "controller_bytes_per_s"))
+        unst = sum(bool(r.get("unstable")) for r in runs)
         body.append(
             [
                 show(key) if isinstance(key, (int, float)) else str(key),
                 str(len(runs)),
                 _fmt(rss.median),
-                f"{_fmt(rss.q25)}–{_fmt(rss.q75)}",
+                f"{_fmt(rss.q25)}–{_fmt(rss.q75)}" if rss.n > 1 else "n/a (one seed)",
                 _fmt(rtt.median * 1000, ".0f") if rtt.n else "n/a",
+                _fmt(ref.median * 1000, ".1f") if ref.n else "n/a",
                 _fmt(bw.median, ".0f"),
-                f"{div}/{len(runs)}",
+                f"{unst}/{len(runs)}",
             ]
         )
     return header, body
@@ -74,7 +120,7 @@ def _realtime_table(rows: Sequence[dict[str, Any]], experiment: str) -> tuple[li
         runs = g[key]
 
         def med(k: str, runs: list[dict[str, Any]] = runs) -> float:
-            return summarise([r[k] for r in runs if r.get(k) is not None]).median
+            return summarise(column(runs, k)).median
 
         body.append(
             [
@@ -91,27 +137,60 @@ def _realtime_table(rows: Sequence[dict[str, Any]], experiment: str) -> tuple[li
     return header, body
 
 
+def _method(cfg: Config) -> list[str]:
+    c, p, net = cfg.controller, cfg.plant, cfg.network.forward
+    from ..control.lqr import axis_lqr_gain
+
+    k = axis_lqr_gain(c.q, c.r)
+    return [
+        f"Plant: one Cartesian axis, x1' = x2, x2' = theta1 u + theta2 x2 + theta3, T = {cfg.sim.time_step_s * 1000:g} ms; "
+        f"theta follows the '{p.variation}' schedule (docs/design.md); Gaussian sensor noise, std "
+        f"{p.noise_std[0] * 1000:g} mm and {p.noise_std[1] * 1000:g} mm/s; acceleration clamp {p.accel_limit_mps2:g} m/s².",
+        f"Reference: {cfg.reference.amplitude_m:g} m, {cfg.reference.frequency_hz:g} Hz sine; LQR Q = diag{tuple(c.q)}, "
+        f"R = {c.r:g}, K = [{k[0]:.4f}, {k[1]:.4f}]; horizon {c.horizon}, delay margin M = {c.delay_margin}.",
+        f"Estimator: RLS with one forgetting factor λ = {c.forgetting_factor:g} on the {c.estimator_baseline_ticks}-tick regression "
+        "(the lambda and estimators experiments vary both).",
+        f"Network: per direction d(t) = a0 + sum of {net.delay.n_freqs} sines (f0 = {net.delay.base_freq_hz:g} Hz), "
+        f"a0 = {net.delay.base_s * 1000:g} ms, d = {net.delay.variation_s * 1000:g} ms unless varied; the delay experiment "
+        "keeps the variation at 0.8 × the base delay; Bernoulli loss when varied.",
+        "RSS: mean over t >= 5 s of (x1_ideal - x1)², true positions; the ideal is the same plant, schedule and noise "
+        "samples under local control without delay. Unstable: diverged, non-finite, a growing error to the ideal, or a "
+        "limit cycle held by the clamp (npcs.sim.metrics.instability).",
+        "Bandwidth: the controller's outgoing bytes per second, counted from the encoded packets including their "
+        "32-byte authentication tag.",
+        f"Verdicts: paired comparisons (same seed, so the same noise and network); with at least {FULL_SEEDS} seeds a "
+        "bootstrap 95 % interval of the median decides, with fewer every seed must agree; otherwise 'inconclusive'.",
+    ]
+
+
 def build_report(
     out_dir: str | Path,
     *,
     title: str = "npcs: the paper's experiments reproduced",
     command: str | None = None,
     meta: dict[str, str] | None = None,
-    amplitude: float = 0.1,
+    base: Config | None = None,
 ) -> tuple[list[Claim], list[str]]:
     """Draw the figures and write report.md / report.html from ``out_dir/results.parquet``.
 
-    Returns the evaluated claims and the figure files drawn.
+    ``base`` is the plan's base config; when None it is read from ``base_config.toml`` in
+    ``out_dir`` if there is one, else the defaults. Returns the claims and the figures drawn.
     """
     out = Path(out_dir)
+    if base is None:
+        from ..config import load_config
+
+        path = out / BASE_CONFIG
+        base = load_config(path) if path.is_file() else Config()
     rows = read_table(out)
     failed = [r for r in rows if r.get("error")]
+    margins = margins_of(base)
 
     def load(rid: str) -> dict[str, np.ndarray]:
         return read_trace(out / "traces" / f"{rid}.parquet")
 
-    drawn = draw_all(rows, out, load)
-    claims = evaluate_claims(rows, amplitude=amplitude)
+    drawn = draw_all(rows, out, load, margins=margins, forgetting_factor=base.controller.forgetting_factor)
+    claims = evaluate_claims(rows, base)
 
     page = Page(title)
     info = [
@@ -127,9 +206,11 @@ def build_report(
     page.bullets(info)
     page.para(
         "Each claim of the paper is checked against this run with a criterion fixed in advance "
-        "(npcs.experiments.claims); numbers are medians over seeds with their interquartile range "
-        "(and a bootstrap 95 % interval of the median when there are at least 8 seeds). A claim that "
-        "does not hold is reported as such; the experiments are not tuned to make it hold."
+        "(npcs.experiments.claims). Effects are judged on paired comparisons (same seed): with at least "
+        f"{FULL_SEEDS} seeds a claim is reproduced only when the bootstrap 95 % interval of the median excludes "
+        "the threshold in the claimed direction, with fewer only when every seed agrees; an effect inside the "
+        "spread is inconclusive. A claim that does not hold is reported as such; the experiments are not tuned "
+        "to make it hold."
     )
     page.heading("Claims")
     page.table(
@@ -138,15 +219,10 @@ def build_report(
     )
     page.heading("Criteria", 3)
     page.bullets([f"{c.key}: {c.criterion}" for c in claims])
-    beyond = beyond_findings(
-        rows, amplitude=amplitude, delay_margin_s=delay_margin_s(axis_lqr_gain((1.0, 0.5), 0.1))
-    )
+    beyond = beyond_findings(rows, base)
     if beyond:
         page.heading("Beyond the paper")
-        page.table(
-            ["finding", "verdict", "this run"],
-            [[c.paper, c.verdict, c.evidence] for c in beyond],
-        )
+        page.table(["finding", "verdict", "this run"], [[c.paper, c.verdict, c.evidence] for c in beyond])
         page.bullets([f"{c.key}: {c.criterion}" for c in beyond])
     rt = realtime_claims(rows)
     if rt:
@@ -168,19 +244,9 @@ def build_report(
     for file in drawn:
         page.image(file, FIGURES.get(file, file))
     page.heading("Tables")
-    for exp in (
-        "predictor",
-        "no-predictor",
-        "delay",
-        "margin",
-        "loss",
-        "features",
-        "estimators",
-        "margin-improved",
-        "delay-no-predictor",
-    ):
+    for exp, heading in _TABLES:
         if group(rows, exp):
-            page.heading(exp, 3)
+            page.heading(heading, 3)
             header, body = _experiment_table(rows, exp)
             page.table(header, body)
     if failed:
@@ -190,15 +256,6 @@ def build_report(
             [[r["experiment"], str(r["label"]), str(r["seed"]), str(r["error"])] for r in failed],
         )
     page.heading("Method")
-    page.bullets(
-        [
-            "Plant: one Cartesian axis, x1' = x2, x2' = theta1 u + theta2 x2 + theta3, T = 8 ms; theta follows the 'paper' schedule (DESIGN.md section 2); Gaussian sensor noise (1 mm, 1 cm/s).",
-            "Reference: 0.1 m, 0.2 Hz sine; LQR Q = diag(1, 0.5), R = 0.1, K = [3.1623, 3.3652].",
-            "Network: per direction d(t) = a0 + sum of 20 sines (f0 = 0.4 Hz), a0 = 125 ms, d = 100 ms unless varied; Bernoulli loss when varied.",
-            "RSS: mean over t >= 5 s of (x1_ideal - x1)², true positions; the ideal is the same plant, schedule and noise samples under local control without delay.",
-            "Bandwidth: the controller's outgoing bytes per second, counted from the encoded packets including their 32-byte authentication tag.",
-            "Delay experiment: variation = 0.8 × base (100 ms at 125 ms), both directions.",
-        ]
-    )
+    page.bullets(_method(base))
     page.write(out)
     return claims, drawn

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import html
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,17 +67,17 @@ class Page:
         for kind, data in self.blocks:
             if kind == "h":
                 level, text = data
-                body.append(f"<h{level}>{html.escape(text)}</h{level}>")
+                body.append(f"<h{level}>{_inline(text)}</h{level}>")
             elif kind == "p":
-                body.append(f"<p>{html.escape(str(data))}</p>")
+                body.append(f"<p>{_inline(str(data))}</p>")
             elif kind == "ul":
-                items = "".join(f"<li>{html.escape(i)}</li>" for i in data)
+                items = "".join(f"<li>{_inline(i)}</li>" for i in data)
                 body.append(f"<ul>{items}</ul>")
             elif kind == "table":
                 header, rows = data
-                th = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+                th = "".join(f"<th>{_inline(h)}</th>" for h in header)
                 trs = "".join(
-                    "<tr>" + "".join(f"<td class='{_cls(c)}'>{html.escape(c)}</td>" for c in r) + "</tr>"
+                    "<tr>" + "".join(f"<td class='{_cls(c)}'>{_inline(c)}</td>" for c in r) + "</tr>"
                     for r in rows
                 )
                 body.append(f"<table><thead><tr>{th}</tr></thead><tbody>{trs}</tbody></table>")
@@ -97,6 +98,8 @@ class Page:
             "th{background:#f3f3f3}td.ok{background:#e5f5e5}td.partly{background:#fff5d6}td.no{background:#fbe3e3}"
             "figure{margin:1.5rem 0}img{max-width:100%}figcaption{font-style:italic;color:#555}"
             "pre{background:#f6f6f6;padding:.6rem;overflow-x:auto}"
+            "code{background:#f3f3f3;padding:0 .2rem;border-radius:3px;font-size:.9em}"
+            "td.inconclusive{background:#eeeeee}td.unsupported{background:#e6ecf7}"
         )
         return (
             f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(self.title)}</title>"
@@ -110,5 +113,19 @@ class Page:
         return md, ht
 
 
+_CODE = re.compile(r"`([^`]+)`")
+
+
+def _inline(text: str) -> str:
+    """HTML of one line of Markdown-ish text: escaped, with `code` spans as <code>."""
+    return _CODE.sub(lambda m: f"<code>{m.group(1)}</code>", html.escape(text, quote=False))
+
+
 def _cls(cell: str) -> str:
-    return {"reproduced": "ok", "partly": "partly", "not reproduced": "no"}.get(cell, "")
+    return {
+        "reproduced": "ok",
+        "partly": "partly",
+        "not reproduced": "no",
+        "inconclusive": "inconclusive",
+        "not supported by the stated plant": "unsupported",
+    }.get(cell, "")

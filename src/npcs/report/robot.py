@@ -134,8 +134,12 @@ def arm_joint_path(positions: FloatArray, cfg: Config | None = None) -> FloatArr
     return out
 
 
-def _scene_of(source: Source, at_s: float | None) -> tuple[Config | None, FloatArray, FloatArray, FloatArray]:
-    """(config, path to draw (n, 3), reference path (m, 3), TCP position of the pose (3,))."""
+def _scene_of(
+    source: Source, at_s: float | None, tail_s: float | None = None
+) -> tuple[Config | None, FloatArray, FloatArray, FloatArray]:
+    """(config, path to draw (n, 3), reference path (m, 3), TCP position of the pose (3,)).
+
+    ``tail_s``: draw only the last ``tail_s`` seconds of the paths before the pose."""
     if isinstance(source, Config):
         ref = _reference_path(source)
         return source, ref, ref, ref[0]
@@ -143,8 +147,9 @@ def _scene_of(source: Source, at_s: float | None) -> tuple[Config | None, FloatA
         raise ValueError("render_arm needs a 3-axis trace (plant.kind 'ur5') or a config")
     t = np.asarray(source["t"])
     k = len(t) - 1 if at_s is None else int(np.clip(np.searchsorted(t, at_s), 0, len(t) - 1))
+    k0 = 0 if tail_s is None else int(np.searchsorted(t, t[k] - tail_s))
     x = _xyz(source, "x1")
-    return None, x[: k + 1], _xyz(source, "r"), x[k]
+    return None, x[k0 : k + 1], _xyz(source, "r")[k0 : k + 1], x[k]
 
 
 _GL_FAILED: list[str] = []
@@ -251,12 +256,34 @@ class _MujocoView:
         self.ctx.free()
 
 
-MAX_SEGMENTS = 150
+MAX_SEGMENTS = 400
 """A drawn path has at most this many segments (each one capsule in the scene)."""
 _REF_RGBA = (0.35, 0.35, 0.35, 0.55)
 _PATH_RGBA = (0.10, 0.40, 0.85, 1.0)
 _LOOKAT = np.array([-0.3, -0.05, 0.3])
 """Camera target [m]: between the base and the default path."""
+
+
+def _with_legend(
+    img: NDArray[Any], entries: list[tuple[str, tuple[float, float, float, float]]]
+) -> NDArray[Any]:
+    """The rendering with a legend box in its upper left corner: a line of each colour and its name."""
+    from PIL import Image, ImageDraw
+
+    im = Image.fromarray(np.asarray(img, dtype=np.uint8)).convert("RGB")
+    draw = ImageDraw.Draw(im)
+    scale = max(1, im.width // 480)
+    line_h = 14 * scale
+    box_w = 170 * scale
+    draw.rectangle(
+        (8, 8, 8 + box_w, 8 + line_h * len(entries) + 8), fill=(255, 255, 255), outline=(90, 90, 90)
+    )
+    for i, (label, rgba) in enumerate(entries):
+        y = 8 + 4 + i * line_h + line_h // 2
+        colour = tuple(int(255 * c) for c in rgba[:3])
+        draw.line((16, y, 16 + 24 * scale, y), fill=colour, width=3 * scale)
+        draw.text((24 + 26 * scale, y - 5 * scale), label, fill=(20, 20, 20), font_size=11 * scale)
+    return np.asarray(im)
 
 
 def _save_png(img: NDArray[Any], path: Path) -> None:
@@ -307,6 +334,7 @@ def render_arm(
     path_png: str | Path,
     *,
     at_s: float | None = None,
+    tail_s: float | None = None,
     width: int = 960,
     height: int = 720,
     backend: Literal["auto", "mujoco", "matplotlib"] = "auto",
@@ -320,6 +348,9 @@ def render_arm(
     path_png : path
     at_s : float, optional
         Time of the pose [s]; the trace's last tick by default.
+    tail_s : float, optional
+        Draw only the paths' last ``tail_s`` seconds before the pose (one turn, say); all of
+        them by default.
     backend : {'auto', 'mujoco', 'matplotlib'}
         'auto' renders with MuJoCo offscreen and falls back to matplotlib when no OpenGL
         context can be made.
@@ -329,7 +360,7 @@ def render_arm(
     str
         The backend used: 'mujoco:<gl>' or 'matplotlib'.
     """
-    cfg, path, ref, p = _scene_of(source, at_s)
+    cfg, path, ref, p = _scene_of(source, at_s, tail_s)
     q = arm_joint_path(p[None, :], cfg)[0]
     out = Path(path_png)
     if backend != "matplotlib":
@@ -344,7 +375,7 @@ def render_arm(
                 img = view.frame(q, [(ref, _REF_RGBA), (path, _PATH_RGBA)])
             finally:
                 view.close()
-            _save_png(img, out)
+            _save_png(_with_legend(img, [("actual TCP path", _PATH_RGBA), ("reference", _REF_RGBA)]), out)
             return f"mujoco:{view.backend}"
     _save_png(_chain_image(q, path, ref, (width, height)), out)
     return "matplotlib"

@@ -74,6 +74,44 @@ def sweep_report(out_dir: str | Path) -> str:
     return "\n".join(lines)
 
 
+_WORDS = {
+    "controller.delay_margin": "delay margin M [values per packet]",
+    "controller.horizon": "horizon H [ticks]",
+    "controller.forgetting_factor": "forgetting factor λ",
+    "controller.use_predictor": "predictor on",
+    "controller.use_estimator": "estimator on",
+    "controller.use_integrator": "integrator model on",
+    "controller.use_old_control": "old-control reuse on",
+    "controller.answer_every": "answer every n-th state packet",
+    "controller.estimator_baseline_ticks": "estimator regression baseline [ticks]",
+    "plant.variation": "parameter schedule",
+    "plant.accel_limit_mps2": "acceleration limit [m/s²]",
+    "sim.seed": "seed",
+}
+
+
+def key_in_words(key: str) -> str:
+    """A config key as a reader would name it (``network.forward.loss.rate`` -> 'forward loss rate')."""
+    if key in _WORDS:
+        return _WORDS[key]
+    parts = key.split(".")
+    if parts[0] == "network" and len(parts) >= 3:
+        rest = tuple(parts[2:])
+        words = _NETWORK_WORDS.get(rest, " ".join(rest).replace("_", " "))
+        return f"{parts[1]} {words}"
+    return parts[-1].replace("_", " ")
+
+
+_NETWORK_WORDS = {
+    ("delay", "base_s"): "base delay [s]",
+    ("delay", "variation_s"): "delay variation [s]",
+    ("loss", "rate"): "loss rate",
+    ("loss", "mean_burst"): "mean loss burst [packets]",
+    ("rate_bps",): "link rate [bit/s]",
+    ("queue_bytes",): "queue [bytes]",
+}
+
+
 def _figure(points: dict[tuple[Any, ...], list[dict[str, Any]]], keys: list[str], out: Path) -> bool:
     if not points or not keys:
         return False
@@ -101,8 +139,10 @@ def _figure(points: dict[tuple[Any, ...], list[dict[str, Any]]], keys: list[str]
         ax.errorbar(xpos, med, yerr=err, marker="o", capsize=3, label=label)
         if not xs_numeric:
             ax.set_xticks(xpos, [str(x) for x in xlab])
-    ax.set_xlabel(keys[0])
-    ax.set_ylabel("RSS [m²]")
+    ax.set_xlabel(key_in_words(keys[0]))
+    ax.set_ylabel("RSS [m²] (median, IQR over seeds)")
+    others = f", one line per {', '.join(key_in_words(k) for k in keys[1:])}" if len(keys) > 1 else ""
+    ax.set_title(f"RSS against {key_in_words(keys[0])}{others}", fontsize=9)
     if all(q > 0 for pts in series.values() for _, v in pts for q in v):
         ax.set_yscale("log")
     if len(series) > 1:
