@@ -93,9 +93,12 @@ def axis_metrics(trace: dict[str, FloatArray], eval_start_s: float, n_axes: int 
 
 GROWTH_WINDOWS = 8
 """The evaluation interval is cut into this many equal windows for the growth test."""
-GROWTH_FACTOR = 4.0
-"""Growing: the RMS error to the ideal in the last window is at least this many times that
-in the window ending at the middle of the interval, and it rose over each of the last three."""
+GROWTH_FACTOR = 10.0
+"""Growing: a straight line fitted to the logarithm of the windows' RMS error to the ideal
+(an exponential) rises by at least this factor over the evaluation interval, ..."""
+GROWTH_FIT_R2 = 0.9
+"""... and explains at least this share of the log RMS's variance (a steady exponential, as
+an unstable linear mode grows, not a burst of loss late in the run), ..."""
 GROWTH_FLOOR_M = 1e-6
 """...and the last window's RMS error is at least this [m] (far above rounding, far below
 any tracking error that matters), so a perfect loop's rounding noise is never 'growing'."""
@@ -158,6 +161,22 @@ def instability(
         if frac >= SATURATED_FRACTION and switches >= SATURATED_SWITCHES and frac_ideal <= frac / 5:
             return "saturated oscillation"
     return None
+
+
+def _growth(t: FloatArray, err: FloatArray) -> float | None:
+    """The fitted growth factor of the error over the interval when it counts as growing."""
+    windows = np.array_split(np.arange(t.size), GROWTH_WINDOWS)
+    rms = np.array([np.sqrt(np.mean(err[w] ** 2)) for w in windows])
+    if rms[-1] < GROWTH_FLOOR_M or not (rms > 0).all():
+        return None
+    centre = np.array([t[w].mean() for w in windows])
+    y = np.log(rms)
+    slope, icpt = np.polyfit(centre, y, 1)
+    resid = y - (slope * centre + icpt)
+    total = float(np.sum((y - y.mean()) ** 2))
+    r2 = 1.0 - float(np.sum(resid**2)) / total if total > 0 else 0.0
+    factor = float(np.exp(slope * (t[-1] - t[0])))
+    return factor if factor >= GROWTH_FACTOR and r2 >= GROWTH_FIT_R2 else None
 
 
 def _finite(v: float) -> float | None:
