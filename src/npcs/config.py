@@ -247,7 +247,9 @@ class PlantConfig(_Model):
     kind: Literal["axis", "ur5", "ur5_rtde"] = "axis"
     """'axis': the paper's one-axis plant; 'ur5': a UR5 in MuJoCo, driven in x, y, z;
     'ur5_rtde': a real UR through ur_rtde (see docs/ur_robot.md)."""
-    noise_std: tuple[NonNegFloat, NonNegFloat] = (1e-3, 1e-2)
+    noise_std: tuple[NonNegFloat, NonNegFloat] = (1e-3, 1e-3)
+    """Std of the Gaussian sensor noise on position [m] and velocity [m/s], independent per tick
+    and output (DESIGN.md: one distribution, 1 mm and 1 mm/s)."""
     variation: Literal["none", "paper"] = "paper"
     accel_limit_mps2: PositiveFloat = 5.0
     """Commands beyond this magnitude are clamped (and counted) at the plant."""
@@ -282,10 +284,19 @@ class ControllerConfig(_Model):
     horizon: Annotated[int, Field(ge=1, le=4096)] = 100
     delay_margin: Annotated[int, Field(ge=1, le=1024)] = 16
     use_predictor: bool = True
+    without_predictor: Literal["paper", "delayed_lqr"] = "paper"
+    """How the loop runs with use_predictor = false. 'paper' (the paper's "assumes no delay"):
+    the received state is taken as the current one and the loop is closed from the predicted
+    arrival tick with the reference there. 'delayed_lqr': the plain delayed LQR, every value of
+    the window -K (y[m] - r[m]), the local law applied late."""
+    answer_every: Annotated[int, Field(ge=1, le=1024)] = 1
+    """Answer only every n-th new state packet received (a slow or rate-limited controller);
+    the others still feed the RTT estimate and the estimator. 1: answer each one (the paper)."""
     use_integrator: bool = True
     use_old_control: bool = True
     use_estimator: bool = True
-    forgetting_factor: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.999
+    forgetting_factor: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.98
+    """RLS forgetting factor, one for all parameters (DESIGN.md: 0.98; 0.999 lags the schedule)."""
     estimator_p0: PositiveFloat = 1.0
     """Initial covariance of the RLS estimator (times the identity)."""
     estimator_baseline_ticks: Annotated[int, Field(ge=1, le=1024)] = 1
