@@ -51,7 +51,7 @@ class Channel:
     def transmit(self, t_send: float, n_bytes: int) -> float | None:
         self.sent += 1
         self.bytes_sent += n_bytes
-        if self.loss.lost():
+        if self.loss.lost() or self.delay.lost_at(t_send):  # the loss model draws for every packet
             self.lost += 1
             return None
         depart = t_send

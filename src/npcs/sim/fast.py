@@ -68,7 +68,9 @@ FloatArray = NDArray[np.float64]
 
 def fast_supported(cfg: Config) -> bool:
     """The compiled engine covers the axis plant; other plants use the object engine."""
-    return cfg.plant.kind == "axis"
+    from ..network.engines import needs_objects
+
+    return cfg.plant.kind == "axis" and not needs_objects(cfg)
 
 
 def _channel_arrays(
