@@ -327,41 +327,115 @@ class CompensatorConfig(_Model):
     """Braking applies u = -gain * v (within the acceleration limit)."""
 
 
+NETEM_KINDS = ("uniform", "normal", "pareto", "paretonormal", "table")
+"""Delay kinds drawn per packet as netem draws them (npcs.network.netem)."""
+
+
 class DelayConfig(_Model):
-    kind: Literal["constant", "sines", "trace"] = "sines"
+    kind: Literal["constant", "sines", "trace", "uniform", "normal", "pareto", "paretonormal", "table"] = (
+        "sines"
+    )
+    """'constant', 'sines' (the paper's), 'trace' (a measured CSV), or netem's per-packet
+    draws: 'uniform', 'normal', 'pareto', 'paretonormal', 'table' (base_s the mean, jitter_s,
+    correlation; see docs/netem.md)."""
     base_s: NonNegFloat = 0.125
+    """Constant delay, the sines' a0, or a netem kind's mean [s]."""
     variation_s: NonNegFloat = 0.1
     base_freq_hz: PositiveFloat = 0.4
     n_freqs: Annotated[int, Field(ge=1, le=200)] = 20
     seed: Annotated[int, Field(ge=0, lt=2**63)] | None = None
-    """Seed of the phases; None derives it from sim.seed and the channel."""
+    """Seed of the phases (or of a netem kind's draws); None derives it from sim.seed and the channel."""
     path: Path | None = None
-    """CSV of send time [s] and delay [s] for kind = 'trace'."""
+    """CSV of send time [s], delay [s] (and optionally lost) for kind = 'trace'; for kind =
+    'table', the distribution: a netem .dist file, or delay samples (docs/netem.md)."""
+    jitter_s: NonNegFloat = 0.0
+    """netem kinds: the jitter [s], the distribution's scale (uniform: within +- jitter_s)."""
+    correlation: Probability = 0.0
+    """netem kinds: how much each packet's draw depends on the previous one's (0 .. 1)."""
+    netem: str | None = None
+    """The same as tc-netem(8) writes it, e.g. '100ms 20ms 25% distribution pareto': sets
+    kind, base_s, jitter_s, correlation (and path for a table file)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_netem(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or data.get("netem") is None:
+            return data
+        from .network.netem import NetemError, parse_netem_delay
+
+        text = data["netem"]
+        if not isinstance(text, str):
+            return data  # the field's own check names it
+        try:
+            spec = parse_netem_delay(text)
+        except NetemError as err:
+            raise ValueError(f"netem: {err}") from None
+        parsed = {
+            "kind": spec.distribution,
+            "base_s": spec.mean_s,
+            "jitter_s": spec.jitter_s,
+            "correlation": spec.correlation,
+        }
+        if spec.table_path is not None:
+            parsed["path"] = spec.table_path
+        out = dict(data)
+        for key, value in parsed.items():
+            given = out.get(key)
+            same = given == value or (
+                key == "path" and given is not None and Path(str(given)) == Path(str(value))
+            )
+            if key in out and not same:
+                raise ValueError(f"netem {text!r} sets {key} = {value!r}, but {key} = {given!r} is given too")
+            out.setdefault(key, value)
+        return out
 
     @model_validator(mode="after")
     def _trace_needs_path(self) -> DelayConfig:
-        if self.kind == "trace":
+        if self.kind in ("trace", "table"):
             if self.path is None:
-                raise ValueError("kind 'trace' needs a path")
+                raise ValueError(f"kind {self.kind!r} needs a path")
             if not Path(self.path).is_file():
-                raise ValueError(f"trace file not found: {self.path}")
+                raise ValueError(f"{self.kind} file not found: {self.path}")
+        if self.kind in NETEM_KINDS[1:] and self.jitter_s == 0.0:
+            raise _KeyError(
+                "jitter_s", f"kind {self.kind!r} draws from a distribution scaled by jitter_s; give it (> 0)"
+            )
+        if self.kind not in NETEM_KINDS:
+            _unused_keys(
+                self,
+                {"kind", "base_s", "variation_s", "base_freq_hz", "n_freqs", "seed", "path"},
+                f"delay kind {self.kind!r}",
+            )
         return self
 
 
 class LossConfig(_Model):
-    kind: Literal["none", "bernoulli", "gilbert"] = "none"
+    kind: Literal["none", "bernoulli", "gilbert", "gemodel"] = "none"
+    """'bernoulli', 'gilbert' (Gilbert-Elliott by rate and mean burst), or 'gemodel':
+    netem's Gilbert-Elliott with its four parameters p, r, 1-h, 1-k."""
     rate: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.0
     """Long-run fraction of packets lost."""
     mean_burst: Annotated[float, Field(ge=1, allow_inf_nan=False)] = 4.0
     """Gilbert-Elliott: mean number of packets in a loss burst (the bad state's mean stay)."""
     seed: Annotated[int, Field(ge=0, lt=2**63)] | None = None
+    p: Probability = 0.0
+    """gemodel: probability of going from the good to the bad state, per packet."""
+    r: Probability | None = None
+    """gemodel: probability of going from the bad to the good state (None: 1 - p, as netem)."""
+    one_minus_h: Probability = 1.0
+    """gemodel: loss probability in the bad state (netem's 1-h)."""
+    one_minus_k: Probability = 0.0
+    """gemodel: loss probability in the good state (netem's 1-k)."""
 
     @model_validator(mode="after")
     def _keys_of_kind(self) -> LossConfig:
-        used = {"none": {"kind"}, "bernoulli": {"kind", "rate", "seed"}}.get(
-            self.kind, {"kind", "rate", "mean_burst", "seed"}
-        )
-        hint = "; set the loss kind as well (bernoulli or gilbert)" if self.kind == "none" else ""
+        used = {
+            "none": {"kind"},
+            "bernoulli": {"kind", "rate", "seed"},
+            "gilbert": {"kind", "rate", "mean_burst", "seed"},
+            "gemodel": {"kind", "p", "r", "one_minus_h", "one_minus_k", "seed"},
+        }[self.kind]
+        hint = "; set the loss kind as well (bernoulli, gilbert or gemodel)" if self.kind == "none" else ""
         _unused_keys(self, used, f"loss kind {self.kind!r}", hint)
         return self
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..config import ChannelConfig, Config, DelayConfig, LossConfig
+from ..config import NETEM_KINDS, ChannelConfig, Config, DelayConfig, LossConfig
 from ..seeding import stream
 from .delay import ConstantDelay, DelayFunction, SumOfSinesDelay, TraceDelay
 from .loss import BernoulliLoss, GilbertElliottLoss, LossModel, NoLoss
@@ -72,13 +72,23 @@ def make_delay(cfg: DelayConfig, rng: np.random.Generator) -> DelayFunction:
         return ConstantDelay(cfg.base_s)
     if cfg.kind == "sines":
         return SumOfSinesDelay(cfg.base_s, cfg.variation_s, cfg.base_freq_hz, cfg.n_freqs, rng)
+    if cfg.kind in NETEM_KINDS:
+        from .netem import NetemDelay, NetemDelaySpec
+
+        path = None if cfg.path is None else str(cfg.path)
+        return NetemDelay(NetemDelaySpec(cfg.base_s, cfg.jitter_s, cfg.correlation, cfg.kind, path), rng)
     assert cfg.path is not None
     return TraceDelay.from_csv(cfg.path)
 
 
 def make_loss(cfg: LossConfig, rng: np.random.Generator) -> LossModel:
-    if cfg.kind == "none" or cfg.rate == 0.0:
+    if cfg.kind == "none" or (cfg.kind != "gemodel" and cfg.rate == 0.0):
         return NoLoss()
+    if cfg.kind == "gemodel":
+        from .netem import GEModel, GEModelLoss
+
+        r = 1.0 - cfg.p if cfg.r is None else cfg.r
+        return GEModelLoss(GEModel(cfg.p, r, cfg.one_minus_h, cfg.one_minus_k), rng)
     if cfg.kind == "bernoulli":
         return BernoulliLoss(cfg.rate, rng)
     return GilbertElliottLoss(cfg.rate, cfg.mean_burst, rng)

@@ -14,6 +14,12 @@ __all__ = ["needs_objects", "channel_needs_objects"]
 
 def channel_needs_objects(ch: ChannelConfig) -> str | None:
     """Why this channel needs the object engine, or None."""
+    from ..config import NETEM_KINDS
+
+    if ch.delay.kind in NETEM_KINDS:
+        return f"netem's {ch.delay.kind} delay"
+    if ch.loss.kind == "gemodel":
+        return "netem's gemodel loss"
     if ch.delay.kind == "trace" and ch.delay.path is not None:
         from .delay import TraceDelay, TraceError
 
