@@ -158,7 +158,13 @@ def _extra_commands() -> list[Callable[[Any], None]]:
     regs: list[Callable[[Any], None]] = []
     import importlib
 
-    for mod in ("npcs.experiments.cli", "npcs.realtime.cli", "npcs.testbed.cli", "npcs.traces.cli"):
+    for mod in (
+        "npcs.experiments.cli",
+        "npcs.realtime.cli",
+        "npcs.testbed.cli",
+        "npcs.traces.cli",
+        "npcs.export",
+    ):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as err:
