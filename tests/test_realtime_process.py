@@ -31,7 +31,9 @@ def _group(pgid: int) -> list[tuple[int, str]]:
 
 def test_ctrl_c_stops_plant_controller_and_supervisor_and_keeps_the_partial_run(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "NPCS_KEY"}
-    before = set(Path("/tmp").glob("npcs-rt-*"))
+    own_tmp = tmp_path / "tmp"  # its own temporary directory: other runs on the machine don't count
+    own_tmp.mkdir()
+    env["TMPDIR"] = str(own_tmp)
     p = subprocess.Popen(
         [sys.executable, "-m", "npcs.realtime", "realtime", "--json", "--duration", "30"],
         stdout=subprocess.PIPE,
@@ -63,4 +65,4 @@ def test_ctrl_c_stops_plant_controller_and_supervisor_and_keeps_the_partial_run(
     assert 0 < m["sim_time_s"] < 30 and m["plant_exit"] == 0 and m["controller_exit"] == 0
     time.sleep(0.2)
     assert _group(p.pid) == []  # no orphans
-    assert set(Path("/tmp").glob("npcs-rt-*")) == before  # and no leftover working directory
+    assert list(own_tmp.glob("npcs-rt-*")) == []  # and no leftover working directory

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ..cli import ensure_out_dir
 from ..config import ConfigError, load_config, parse_override
 
 __all__ = ["register"]
@@ -93,6 +94,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             RT_QUICK if args.quick else RT_FULL, config_path=args.config, overrides=args.overrides
         )
     out: Path = args.out
+    ensure_out_dir(out)
     store = ResultStore(out)
     form = "quick" if args.quick else "full"
     print(f"npcs reproduce ({form}): {len(specs)} runs over {scale.seeds} seeds into {out}/", file=sys.stderr)
@@ -138,7 +140,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     claims, _ = build_report(out, command=command, meta=meta, base=base_cfg)
     print(summary.line(), file=sys.stderr)
     _print_claims(claims)
-    print(f"report: {out / 'report.html'}  ({out / 'report.md'}, figures, {out / 'results.parquet'})")
+    _print_report_paths(out)
     return 1 if summary.failed else 0
 
 
@@ -176,16 +178,18 @@ def _run_realtime(specs: list[Any], store: Any, *, progress: bool | None) -> Any
             tb.down()
 
 
-def _print_claims(claims: list[Any], evidence_width: int = 100) -> None:
-    width = max(len(c.key) for c in claims)
-    vwidth = max(len(c.verdict) for c in claims)
+def _print_claims(claims: list[Any], width: int = 110) -> None:
+    import textwrap
+
+    key_width = max(len(c.key) for c in claims)
+    verdict_width = max(len(c.verdict) for c in claims)
     for c in claims:
-        ev = (
-            c.evidence
-            if len(c.evidence) <= evidence_width
-            else c.evidence[: evidence_width - 1].rstrip() + "…"
-        )
-        print(f"  {c.key:<{width}}  {c.verdict:<{vwidth}}  {ev}")
+        evidence = textwrap.shorten(c.evidence, width, placeholder=" …")
+        print(f"  {c.key:<{key_width}}  {c.verdict:<{verdict_width}}  {evidence}")
+
+
+def _print_report_paths(out: Path) -> None:
+    print(f"report: {out / 'report.html'}  ({out / 'report.md'}, figures, {out / 'results.parquet'})")
 
 
 def _parse_grid(items: list[str]) -> list[tuple[str, list[Any]]]:
@@ -253,6 +257,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             }
             specs.append(RunSpec("sweep", ",".join(keys), value, seed, cfg, columns=cols))
     out: Path = args.out
+    ensure_out_dir(out)
     store = ResultStore(out)
     print(
         f"npcs sweep: {len(specs)} runs ({len(specs) // args.seeds} points x {args.seeds} seeds) into {out}/",
@@ -269,6 +274,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     table = sweep_report(out)
     print(summary.line(), file=sys.stderr)
     print(table)
+    _print_report_paths(out)
     return 1 if summary.failed else 0
 
 
@@ -284,11 +290,13 @@ def cmd_plot(args: argparse.Namespace) -> int:
         from ..report.sweep import sweep_report
 
         print(sweep_report(out))
+        _print_report_paths(out)
     else:
         shown = {k: str(v) for k, v in meta.items() if k in ("form", "seeds", "runs")}
         claims, drawn = build_report(out, command=meta.get("command"), meta=shown)
         _print_claims(claims)
-        print(f"redrew {len(drawn)} figures and {out / 'report.html'}")
+        print(f"redrew {len(drawn)} figures")
+        _print_report_paths(out)
     return 0
 
 

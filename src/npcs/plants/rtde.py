@@ -8,8 +8,11 @@ Every tick the adapter
    counted, and the commanded velocity brakes to rest at ``brake_decel_mps2`` instead;
 3. integrates the acceleration into the commanded TCP velocity and sends it with ``speedL``
    (the rotational part holds the start orientation with a small proportional term);
-4. kicks the RTDE watchdog, which stops the robot by itself when the kicks stop for longer
-   than ``1 / watchdog_hz`` (a crashed or stalled process, a lost link).
+4. feeds the RTDE watchdog, which stops the robot by itself when no command came for longer
+   than ``1 / watchdog_hz`` (a crashed or stalled process, a lost link). Each ``speedL``
+   writes the register the watchdog watches, so it is the kick: a ``kickWatchdog`` after it
+   would overwrite the command register within the same controller cycle (ur_rtde's control
+   script reads one command per cycle) and the command would be lost.
 
 The robot is reached through the small :class:`URRobot` interface, so the adapter's logic is
 tested against a fake robot; :func:`connect_rtde` builds the real one from ur_rtde's control
@@ -43,11 +46,14 @@ from .ur5_model import (
     REFUSE_WORKSPACE,
     TOOL_DOWN,
     VELOCITY_WINDUP_MPS,
+    CalibrationError,
+    DHKinematics,
+    Kinematics,
     URLimits,
-    forward_kinematics,
-    geometric_jacobian,
+    load_calibration,
     rotation_error,
     rotation_vector,
+    ur_model,
 )
 
 __all__ = [
@@ -57,6 +63,8 @@ __all__ = [
     "SimulatedUR",
     "connect_rtde",
     "make_rtde_plants",
+    "robot_kinematics",
+    "rtde_frequency",
     "rotvec_to_matrix",
     "matrix_to_rotvec",
     "main",
@@ -128,6 +136,35 @@ def matrix_to_rotvec(rot: FloatArray) -> FloatArray:
 # --------------------------------------------------------------------------- the adapter
 
 
+def robot_kinematics(cfg: Config) -> Kinematics:
+    """The arm's kinematics: its ur_calibration file when ``plant.ur.calibration`` names one,
+    else the nominal DH table of ``plant.ur.model``."""
+    ur = cfg.plant.ur
+    if ur.calibration is None:
+        return DHKinematics(ur_model(ur.model))
+    try:
+        return load_calibration(ur.calibration)
+    except CalibrationError as err:
+        raise ConfigError(f"plant.ur.calibration: {err}") from None
+
+
+def rtde_frequency(cfg: Config) -> float:
+    """The RTDE rate of a run [Hz]: ``plant.ur.rtde_frequency_hz``, else one per tick; it must
+    match the tick and the controller (CB3 125 Hz, e-Series 500 Hz at most)."""
+    ur = cfg.plant.ur
+    dt = cfg.sim.time_step_s
+    hz = ur.rtde_frequency_hz if ur.rtde_frequency_hz is not None else 1.0 / dt
+    if abs(hz * dt - 1.0) > 1e-6:
+        raise ConfigError(f"plant.ur.rtde_frequency_hz: {hz:g} Hz does not match sim.time_step_s = {dt} s")
+    model = ur_model(ur.model)
+    if hz > model.rtde_hz * (1 + 1e-9):
+        raise ConfigError(
+            f"sim.time_step_s: {dt} s asks RTDE for {hz:g} Hz; the {ur.model}'s {model.series} controller "
+            f"runs at most {model.rtde_hz:g} Hz"
+        )
+    return hz
+
+
 class RTDEPlant(Plant):
     """A UR arm behind the plant interface; three Cartesian axes x, y, z of the TCP.
 
@@ -154,6 +191,7 @@ class RTDEPlant(Plant):
         self.ur = cfg.plant.ur
         self.time_step = cfg.sim.time_step_s
         self.limits = URLimits(self.ur, self.time_step)
+        self.kinematics = robot_kinematics(cfg)
         self.start = np.asarray(start, dtype=float)
         self.robot: URRobot | None = None
         self.rotation_hold = TOOL_DOWN.copy()
@@ -164,6 +202,7 @@ class RTDEPlant(Plant):
         self.applied = np.zeros(3)
         self._reading: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray] | None = None
         self._failures = 0
+        self._watchdog_armed = False
         self.closed = False
         # counters
         self.refused_ticks = 0
@@ -177,15 +216,19 @@ class RTDEPlant(Plant):
     # ------------------------------------------------------------------ connection
 
     def connect(self) -> URRobot:
-        """Connect (once), set the watchdog and check the robot stands at the start point."""
+        """Connect (once) and check the robot stands still at the start point.
+
+        The RTDE watchdog is set with the first command, not here: between connecting and the
+        first tick a runner may wait (for its peer, a start signal), and a watchdog armed
+        then would stop the control script before the run begins.
+        """
         if self.robot is not None:
             return self.robot
         if self.closed:
             raise RobotError("the robot connection was closed")
         robot = self._connect()
-        if not robot.setWatchdog(self.ur.watchdog_hz):
-            raise RobotError("could not set the RTDE watchdog")
         self.robot = robot
+        self._watchdog_armed = False
         self._check_safety()
         p, v, rot, _, _ = self._read()
         dist = float(np.linalg.norm(p - self.start))
@@ -206,7 +249,13 @@ class RTDEPlant(Plant):
         return robot
 
     def close(self) -> None:
-        """Brake to rest and stop the control script (safe to call more than once)."""
+        """Brake to rest and stop the control script (safe to call more than once).
+
+        Once the watchdog is armed, the brake is a ramp of ``speedL`` commands, one per tick
+        at ``brake_decel_mps2``, which keeps feeding the watchdog (a blocking ``speedStop``
+        longer than its period would have the controller stop the program mid-brake); the
+        ``speedStop`` then starts at rest.
+        """
         robot = self.robot
         self.robot = None
         self.closed = True
@@ -214,9 +263,27 @@ class RTDEPlant(Plant):
             return
         atexit.unregister(self.close)
         try:
+            if self._watchdog_armed:
+                self._ramp_to_rest(robot)
             robot.speedStop(self.ur.brake_decel_mps2)
         finally:
             robot.stopScript()
+
+    def _ramp_to_rest(self, robot: URRobot) -> None:
+        import time
+
+        dt = self.time_step
+        v = self.v_cmd.copy()
+        step = self.ur.brake_decel_mps2 * dt
+        deadline = time.monotonic()
+        for _ in range(int(float(np.linalg.norm(v)) / step) + 2):
+            speed = float(np.linalg.norm(v))
+            v = v * (max(0.0, speed - step) / speed) if speed > 0 else v
+            if not robot.speedL([*(float(x) for x in v), 0.0, 0.0, 0.0], self.speedl_accel, 0.0):
+                return
+            deadline += dt
+            time.sleep(max(0.0, deadline - time.monotonic()))
+        self.v_cmd = np.zeros(3)
 
     def __enter__(self) -> RTDEPlant:
         self.connect()
@@ -276,6 +343,11 @@ class RTDEPlant(Plant):
         if wn > ROTATION_SPEED_MAX:
             w *= ROTATION_SPEED_MAX / wn
         xd = [*(float(x) for x in self.v_cmd), *(float(x) for x in w)]
+        if not self._watchdog_armed:
+            if not robot.setWatchdog(self.ur.watchdog_hz):
+                self.close()
+                raise RobotError("could not set the RTDE watchdog")
+            self._watchdog_armed = True
         if robot.speedL(xd, self.speedl_accel, 0.0):
             self._failures = 0
         else:
@@ -284,7 +356,6 @@ class RTDEPlant(Plant):
             if self._failures >= MAX_COMMAND_FAILURES:
                 self.close()
                 raise RobotError(f"the robot refused {self._failures} speedL commands in a row")
-        robot.kickWatchdog()
         self._reading = None
 
     def counters(self) -> dict[str, int]:
@@ -324,14 +395,10 @@ class RTDEPlant(Plant):
         self._reading = reading
         return reading
 
-    @staticmethod
-    def _jacobian(q: FloatArray, p_tcp: FloatArray) -> FloatArray:
-        """Jacobian of the TCP point from the DH model; the TCP may sit off the flange."""
-        jac = geometric_jacobian(q)
-        r = p_tcp - forward_kinematics(q)[:3, 3]
-        skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
-        jac[:3] -= skew @ jac[3:]
-        return jac
+    def _jacobian(self, q: FloatArray, p_tcp: FloatArray) -> FloatArray:
+        """Jacobian of the TCP point from the arm's kinematics (calibrated, else nominal DH);
+        the TCP may sit off the flange."""
+        return self.kinematics.point_jacobian(q, p_tcp)
 
 
 # --------------------------------------------------------------------------- robots
@@ -401,8 +468,9 @@ class SimulatedUR:
 
     Each ``speedL`` call advances the arm one tick: it accelerates towards the commanded TCP
     velocity at most at the given acceleration (the robot's ramp) and holds its orientation.
-    The watchdog trips (a protective stop here) when ``speedL`` calls come without kicks for
-    longer than ``1 / min_frequency``. Readings come without noise.
+    The watchdog trips (a protective stop here) when no command (``speedL``, a kick) came for
+    longer than ``1 / min_frequency``: :meth:`idle` lets robot time pass without one.
+    Readings come without noise.
 
     Parameters
     ----------
@@ -431,11 +499,17 @@ class SimulatedUR:
         if self.protective_stop or not self.script_running:
             return False
         self.commands.append(list(xd))
+        self._since_kick = 0  # a command feeds the watchdog, as on the robot
         self._advance(np.asarray(xd[:3], dtype=float), acceleration)
-        self._since_kick += 1
-        if self.watchdog_ticks is not None and self._since_kick > self.watchdog_ticks:
-            self.protective_stop = True
         return True
+
+    def idle(self, ticks: int) -> None:
+        """Robot time passes without a command; the watchdog trips past its period."""
+        for _ in range(ticks):
+            self._since_kick += 1
+            if self.watchdog_ticks is not None and self._since_kick > self.watchdog_ticks:
+                self.protective_stop = True
+            self._advance(self.arm.v_cmd.copy() if not self.protective_stop else np.zeros(3), 1e9)
 
     def speedStop(self, a: float) -> None:
         for _ in range(10_000):
@@ -513,11 +587,8 @@ def make_rtde_plants(
     from .ur import make_ur_plants, start_configuration
 
     ur = cfg.plant.ur
-    dt = cfg.sim.time_step_s
-    if abs(ur.rtde_frequency_hz * dt - 1.0) > 1e-6:
-        raise ConfigError(
-            f"plant.ur.rtde_frequency_hz: {ur.rtde_frequency_hz} Hz does not match sim.time_step_s = {dt} s"
-        )
+    hz = rtde_frequency(cfg)
+    robot_kinematics(cfg)  # a bad calibration file fails now, before any connection
     sim_cfg = cfg.model_copy(update={"plant": cfg.plant.model_copy(update={"kind": "ur5"})})
     _, ideal, reference = make_ur_plants(sim_cfg, n_ticks)
     start, _ = start_configuration(sim_cfg, reference)
@@ -533,7 +604,7 @@ def make_rtde_plants(
         else:
 
             def connect() -> URRobot:
-                return connect_rtde(host, ur.rtde_frequency_hz)
+                return connect_rtde(host, hz)
 
     return RTDEPlant(connect, cfg, start), ideal, reference
 
@@ -566,7 +637,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         host = cfg.plant.ur.host
         if host is None:
             raise ConfigError("plant.ur.host: give the robot's address (--host)")
-        robot: Any = SimulatedUR(cfg) if host == "sim" else connect_rtde(host, cfg.plant.ur.rtde_frequency_hz)
+        robot: Any = SimulatedUR(cfg) if host == "sim" else connect_rtde(host, rtde_frequency(cfg))
         pose = np.asarray(robot.getActualTCPPose(), dtype=float)
         dist = float(np.linalg.norm(pose[:3] - start))
         print(
@@ -574,9 +645,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         print(f"start point {np.round(start, 4).tolist()} m, distance {dist:.4f} m")
         q = np.asarray(robot.getActualQ(), dtype=float)
-        flange = forward_kinematics(q)[:3, 3]
+        flange = robot_kinematics(cfg).flange(q)[:3, 3]
+        which = "calibrated" if cfg.plant.ur.calibration is not None else "nominal"
         print(
-            f"UR5 model at the reported joints: flange {np.round(flange, 4).tolist()} m, "
+            f"{cfg.plant.ur.model.upper()} {which} kinematics at the reported joints: flange {np.round(flange, 4).tolist()} m, "
             f"{float(np.linalg.norm(flange - pose[:3])):.4f} m from the reported TCP "
             "(about 0 with the TCP at the flange: the base frames agree)"
         )
