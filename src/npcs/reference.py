@@ -1,7 +1,9 @@
 """Reference trajectories, evaluated on plant ticks.
 
-A reference gives, for every axis, a position and its derivative as the velocity reference;
-the controllers apply ``u = -K (x - r)``.
+A reference gives, for every axis, a position, its derivative as the velocity reference and
+its second derivative as the acceleration reference: the paper's controller applies
+``u = -K (x - r)`` and reads the first two; the servo and MPC controllers feed the
+acceleration forward through the model (control/tracking.py).
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ FloatArray = NDArray[np.float64]
 
 
 class Reference:
-    """Base class: ``at(t)`` gives an array of shape (n_axes, len(t), 2) [m, m/s]."""
+    """Base class: ``at(t)`` gives an array of shape (n_axes, len(t), 3) [m, m/s, m/s^2]:
+    position, velocity and acceleration."""
 
     n_axes: int = 1
 
@@ -31,7 +34,8 @@ class Reference:
 
 
 class SineReference(Reference):
-    """``r(t) = A sin(2 pi f t)`` with velocity ``A 2 pi f cos(2 pi f t)`` on one axis."""
+    """``r(t) = A sin(2 pi f t)`` with velocity ``A 2 pi f cos(2 pi f t)`` and acceleration
+    ``-A (2 pi f)^2 sin(2 pi f t)`` on one axis."""
 
     def __init__(self, amplitude_m: float, frequency_hz: float) -> None:
         self.amplitude = float(amplitude_m)
@@ -40,9 +44,11 @@ class SineReference(Reference):
 
     def at(self, t: ArrayLike) -> FloatArray:
         t = np.asarray(t, dtype=float)
-        out = np.empty((1, t.size, 2))
-        out[0, :, 0] = self.amplitude * np.sin(self.omega * t)
+        out = np.empty((1, t.size, 3))
+        s = np.sin(self.omega * t)
+        out[0, :, 0] = self.amplitude * s
         out[0, :, 1] = self.amplitude * self.omega * np.cos(self.omega * t)
+        out[0, :, 2] = -self.amplitude * self.omega * self.omega * s
         return out
 
 
@@ -63,7 +69,8 @@ def plane_basis(normal: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
 
 
 class CircleReference(Reference):
-    """A circle in 3-D: ``r(t) = c + R (cos(w t) e1 + sin(w t) e2)``, velocity its derivative.
+    """A circle in 3-D: ``r(t) = c + R (cos(w t) e1 + sin(w t) e2)``, velocity and acceleration
+    its derivatives.
 
     It starts at ``c + R e1`` moving along ``e2``; ``(e1, e2)`` from :func:`plane_basis`.
 
@@ -87,10 +94,12 @@ class CircleReference(Reference):
     def at(self, t: ArrayLike) -> FloatArray:
         t = np.asarray(t, dtype=float).ravel()
         c, s = np.cos(self.omega * t), np.sin(self.omega * t)
-        out = np.empty((3, t.size, 2))
+        out = np.empty((3, t.size, 3))
         rw = self.radius * self.omega
-        out[:, :, 0] = self.centre[:, None] + self.radius * (self.e1[:, None] * c + self.e2[:, None] * s)
+        radial = self.e1[:, None] * c + self.e2[:, None] * s
+        out[:, :, 0] = self.centre[:, None] + self.radius * radial
         out[:, :, 1] = rw * (self.e2[:, None] * c - self.e1[:, None] * s)
+        out[:, :, 2] = -rw * self.omega * radial
         return out
 
 
@@ -118,18 +127,18 @@ class LineSineReference(Reference):
 
     def at(self, t: ArrayLike) -> FloatArray:
         t = np.asarray(t, dtype=float).ravel()
-        out = np.empty((3, t.size, 2))
-        out[:, :, 0] = self.centre[:, None] + self.amplitude * self.direction[:, None] * np.sin(
-            self.omega * t
-        )
+        out = np.empty((3, t.size, 3))
+        s = self.amplitude * self.direction[:, None] * np.sin(self.omega * t)
+        out[:, :, 0] = self.centre[:, None] + s
         out[:, :, 1] = self.amplitude * self.omega * self.direction[:, None] * np.cos(self.omega * t)
+        out[:, :, 2] = -self.omega * self.omega * s
         return out
 
 
 class ReferenceTable:
     """A reference sampled on ticks ``0, 1, ...``, grown on demand.
 
-    ``table`` has shape (n_axes, n_ticks, 2) and is C-contiguous so the compiled kernels
+    ``table`` has shape (n_axes, n_ticks, 3) [m, m/s, m/s^2] and is C-contiguous so the compiled kernels
     can index it directly.
     """
 

@@ -1,12 +1,23 @@
-"""Continuous-time LQR gain from the Riccati equation."""
+"""LQR gains from the Riccati equations: the paper's continuous design and its exact discrete twin."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["axis_lqr_gain", "delay_margin_s", "lqr_gain"]
+__all__ = [
+    "DiscreteLQR",
+    "axis_discrete_lqr",
+    "axis_lqr_gain",
+    "delay_margin_s",
+    "discrete_lqr",
+    "dlqr",
+    "lqr_gain",
+    "sampled_weights",
+]
 
 
 def lqr_gain(a: ArrayLike, b: ArrayLike, q: ArrayLike, r: ArrayLike) -> NDArray[np.float64]:
@@ -59,3 +70,99 @@ def delay_margin_s(gain: ArrayLike) -> float:
     wc = float(np.sqrt(w2))
     phase_margin = float(np.arctan2(k2 * wc, k1))
     return phase_margin / wc
+
+
+@dataclass(frozen=True)
+class DiscreteLQR:
+    """A discrete LQR design on the ZOH-sampled plant with exactly sampled weights.
+
+    Attributes
+    ----------
+    gain : ndarray, shape (n_inputs, n_states)
+        ``K`` of ``u[k] = -K x[k]``.
+    riccati : ndarray, shape (n_states, n_states)
+        ``S`` of the cost to go ``x' S x`` (the DARE solution).
+    poles : ndarray, shape (n_states,), complex
+        Eigenvalues of ``Phi - Gamma K`` (inside the unit circle).
+    phi, gamma : ndarray, shapes (n, n) and (n, n_inputs)
+        The ZOH-discretised plant ``x+ = Phi x + Gamma u``.
+    qd, rd, nd : ndarray, shapes (n, n), (m, m), (n, m)
+        The sampled stage cost ``x' Qd x + 2 x' Nd u + u' Rd u`` of one tick.
+    """
+
+    gain: NDArray[np.float64]
+    riccati: NDArray[np.float64]
+    poles: NDArray[np.complex128]
+    phi: NDArray[np.float64]
+    gamma: NDArray[np.float64]
+    qd: NDArray[np.float64]
+    rd: NDArray[np.float64]
+    nd: NDArray[np.float64]
+
+
+def sampled_weights(
+    a: ArrayLike, b: ArrayLike, q: ArrayLike, r: ArrayLike, dt: float
+) -> tuple[NDArray[np.float64], ...]:
+    """The plant and the cost of one tick with the input held (zero-order hold), exactly.
+
+    Over one tick of length ``dt`` with ``u`` held, the continuous cost integrates to
+    ``x' Qd x + 2 x' Nd u + u' Rd u``, found with Van Loan's block exponential of the plant
+    extended by the held input.
+
+    Returns
+    -------
+    phi, gamma, qd, rd, nd : ndarray
+        Shapes (n, n), (n, m), (n, n), (m, m), (n, m).
+    """
+    a_ = np.atleast_2d(np.asarray(a, dtype=float))
+    b_ = np.asarray(b, dtype=float)
+    if b_.ndim == 1:
+        b_ = b_[:, None]
+    n, m = b_.shape
+    ext = np.zeros((n + m, n + m))
+    ext[:n, :n] = a_
+    ext[:n, n:] = b_
+    w = np.zeros((n + m, n + m))
+    w[:n, :n] = np.atleast_2d(np.asarray(q, dtype=float))
+    w[n:, n:] = np.atleast_2d(np.asarray(r, dtype=float))
+    big = np.zeros((2 * (n + m), 2 * (n + m)))
+    big[: n + m, : n + m] = -ext.T
+    big[: n + m, n + m :] = w
+    big[n + m :, n + m :] = ext
+    e = scipy.linalg.expm(big * dt)
+    f22 = e[n + m :, n + m :]
+    cost = f22.T @ e[: n + m, n + m :]
+    cost = 0.5 * (cost + cost.T)
+    return f22[:n, :n], f22[:n, n:], cost[:n, :n], cost[n:, n:], cost[:n, n:]
+
+
+def discrete_lqr(a: ArrayLike, b: ArrayLike, q: ArrayLike, r: ArrayLike, dt: float) -> DiscreteLQR:
+    """Discrete LQR of ``x' = Ax + Bu`` sampled at ``dt``, minimising the continuous cost
+    ``integral of x'Qx + u'Ru`` exactly over piecewise-constant inputs.
+
+    As ``dt -> 0`` the gain tends to :func:`lqr_gain`'s; at the paper's T = 8 ms it differs
+    from it by about 1 %.
+    """
+    return dlqr(*sampled_weights(a, b, q, r, dt))
+
+
+def dlqr(phi: ArrayLike, gamma: ArrayLike, qd: ArrayLike, rd: ArrayLike, nd: ArrayLike) -> DiscreteLQR:
+    """Discrete LQR of ``x+ = Phi x + Gamma u`` with the stage cost ``x'Qd x + 2x'Nd u + u'Rd u``."""
+    phi_ = np.atleast_2d(np.asarray(phi, dtype=float))
+    gamma_ = np.asarray(gamma, dtype=float).reshape(phi_.shape[0], -1)
+    qd_ = np.atleast_2d(np.asarray(qd, dtype=float))
+    rd_ = np.atleast_2d(np.asarray(rd, dtype=float))
+    nd_ = np.asarray(nd, dtype=float).reshape(gamma_.shape)
+    s = scipy.linalg.solve_discrete_are(phi_, gamma_, qd_, rd_, s=nd_)
+    gain = np.linalg.solve(rd_ + gamma_.T @ s @ gamma_, gamma_.T @ s @ phi_ + nd_.T)
+    poles = np.linalg.eigvals(phi_ - gamma_ @ gain)
+    return DiscreteLQR(gain, s, poles, phi_, gamma_, qd_, rd_, nd_)
+
+
+def axis_discrete_lqr(
+    q: tuple[float, float], r: float, dt: float, theta: tuple[float, float, float] = (1.0, 0.0, 0.0)
+) -> DiscreteLQR:
+    """:func:`discrete_lqr` of one axis ``x1' = x2, x2' = theta1 u + theta2 x2`` (no bias)."""
+    a = [[0.0, 1.0], [0.0, theta[1]]]
+    b = [0.0, theta[0]]
+    return discrete_lqr(a, b, np.diag(q), [[r]], dt)
