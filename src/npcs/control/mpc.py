@@ -43,9 +43,15 @@ __all__ = ["AxisMPC", "MPCResult", "braking_sequence"]
 
 FloatArray = NDArray[np.float64]
 
+INPUT_SCALE = 20.0
+"""The QP's input variables are ``u T / INPUT_SCALE`` [m/s]: an input scaled to the size of the
+velocity change it makes (and by 1/20 more) lets ADMM converge on stretches where a velocity
+limit binds (where it otherwise needed thousands of iterations); 20 needed the fewest
+iterations of 1 .. 40 on the axis problem, with and without active limits (docs/controllers.md)."""
+
 _STATUS = {
     1: "solved",
-    2: "inaccurate",
+    2: "solved_inaccurate",
     3: "infeasible",
     4: "infeasible",
     5: "unbounded",
@@ -53,6 +59,7 @@ _STATUS = {
     7: "max_iter",
     8: "time_limit",
 }
+_OK = ("solved", "solved_inaccurate")
 
 
 @dataclass(frozen=True)
@@ -68,9 +75,12 @@ class MPCResult:
     x : ndarray, shape (H + 1, 2)
         The model's states under ``u`` from ``x0`` [m, m/s].
     status : str
-        "solved"; or why not: "infeasible", "unbounded", "max_iter", "time_limit" (OSQP's),
-        "inaccurate" (OSQP could not reach its tolerances), "overrun" (solved, but past the
-        wall-clock budget), "error" (OSQP raised or returned non-finite values).
+        "solved", or "solved_inaccurate" (OSQP stopped at its iteration cap within ten times
+        its tolerances; the plan still meets the limits, checked on the model); or why not:
+        "infeasible", "unbounded", "max_iter", "time_limit" (OSQP's), "violates_limits" (the
+        model's states under the plan break a limit by more than ``constraint_tol``),
+        "overrun" (solved, but past the wall-clock budget), "error" (OSQP raised or the
+        inputs or its answer were not finite).
     solve_time_s : float
         Wall-clock time of the update and solve, by the MPC's clock [s].
     iterations : int
@@ -85,7 +95,8 @@ class MPCResult:
 
     @property
     def ok(self) -> bool:
-        return self.status == "solved"
+        """The plan is the QP's answer (within the limits), not the braking sequence."""
+        return self.status in _OK
 
 
 def _rollout(x0: FloatArray, u: FloatArray, theta: FloatArray, dt: float) -> FloatArray:
@@ -186,16 +197,16 @@ class AxisMPC:
         OSQP's ADMM tolerances (config ``controller.mpc.eps_abs`` / ``eps_rel``). Loose by
         default: polishing makes the answer exact once ADMM has found the active constraints.
     rho : float
-        OSQP's ADMM step, held fixed (config ``controller.mpc.rho``); 1.0 took the fewest
-        iterations on the axis problem, with and without active limits (docs/controllers.md).
+        OSQP's initial ADMM step (config ``controller.mpc.rho``), adapted every 50 iterations.
     polish : bool
         OSQP's solution polishing (config ``controller.mpc.polish``): it solves the KKT system
         of the active constraints, which makes the plan exact (about 1e-9) where ADMM alone
         stops at its tolerances.
     constraint_tol : float
         The model's states under the returned plan must meet the velocity and position limits
-        within this [m/s, m]; a plan that does not (ADMM stopped early, polishing failed) is
-        "inaccurate" and brakes.
+        within this [m/s, m]; a plan that does not (ADMM stopped at its tolerances on an
+        active limit and polishing failed) is refined once with tolerances a hundred times
+        tighter, and brakes, status "violates_limits", if it still does not.
     warm_start : bool
         Start each solve from the last solution shifted (config ``controller.mpc.warm_start``).
     clock : callable
@@ -238,6 +249,7 @@ class AxisMPC:
         self.time_budget_s = time_budget_s
         self.clock = clock
         self.constraint_tol = float(constraint_tol)
+        self._eps = (float(eps_abs), float(eps_rel))
         self.design = design = axis_discrete_lqr(q, r, dt, design_theta)
         scale = 1.0 / self.dt  # weights of order Q and R, not Q T
         self._qd = design.qd * scale
@@ -245,6 +257,7 @@ class AxisMPC:
         self._nd = design.nd[:, 0] * scale
         self._s = design.riccati * scale
         self.n_var = n = 3 * h  # u_0 .. u_{H-1}, then x_1 .. x_H (two each)
+        self._su = su = INPUT_SCALE / self.dt  # u = su * variable
 
         # cost Hessian (1/2 z' P z): fixed
         rows: list[int] = []
@@ -258,7 +271,7 @@ class AxisMPC:
                 vals.append(v)
 
         for j in range(h):
-            put(j, j, 2.0 * self._rd)
+            put(j, j, 2.0 * self._rd * su * su)
         for j in range(1, h + 1):
             xi = self._xi(j)
             w = self._s if j == h else self._qd
@@ -267,7 +280,7 @@ class AxisMPC:
                     put(xi + a, xi + b, 2.0 * w[a, b])
             if j < h:
                 for a in range(2):
-                    put(j, xi + a, 2.0 * self._nd[a])
+                    put(j, xi + a, 2.0 * self._nd[a] * su)
         p = sp.csc_matrix((vals, (rows, cols)), shape=(n, n))
 
         # constraints: dynamics (2H equality rows), u bounds (H), x bounds (2H)
@@ -307,8 +320,8 @@ class AxisMPC:
 
         self._l = np.zeros(5 * h)
         self._u = np.zeros(5 * h)
-        self._l[2 * h : 3 * h] = -self.accel_limit
-        self._u[2 * h : 3 * h] = self.accel_limit
+        self._l[2 * h : 3 * h] = -self.accel_limit / su
+        self._u[2 * h : 3 * h] = self.accel_limit / su
         self._l[3 * h :: 2] = self.position_limits[0]
         self._u[3 * h :: 2] = self.position_limits[1]
         self._l[3 * h + 1 :: 2] = -self.velocity_limit
@@ -326,10 +339,10 @@ class AxisMPC:
             "polishing": bool(polish),
             "warm_starting": bool(warm_start),
             "time_limit": float(time_budget_s) if time_budget_s is not None else 1e10,
-            # a fixed step: OSQP's adaptive one is re-tuned on a timed interval by default, so
-            # the iterates (and the plan) would depend on the machine's load; and on this
-            # problem the fixed rho = 1 needed the fewest iterations (docs/controllers.md)
-            "adaptive_rho": False,
+            # rho adapted every 50 iterations: OSQP's default interval is timed, so the
+            # iterates (and the plan) would depend on the machine's load
+            "adaptive_rho": True,
+            "adaptive_rho_interval": 50,
         }
         self._solver = osqp.OSQP()
         self._solver.setup(p, self._q, a, self._l, self._u, **settings)
@@ -338,6 +351,7 @@ class AxisMPC:
         self._last_y: FloatArray | None = None
         self._last_tick: int | None = None
         self._set_theta(np.asarray(design_theta, dtype=float))
+        _rollout(np.zeros(2), np.zeros(1), self._theta, self.dt)  # load the compiled code now, not in a solve
         # counters
         self.solves = 0
         self.failures = 0
@@ -349,7 +363,8 @@ class AxisMPC:
 
     def _a_values(self, theta: FloatArray) -> FloatArray:
         phi12, phi22, g1, g2 = (float(c) for c in zoh_coefficients(float(theta[1]), self.dt))
-        table = np.array([1.0, -1.0, -phi12, -phi22, -theta[0] * g1, -theta[0] * g2])
+        su = self._su
+        table = np.array([1.0, -1.0, -phi12, -phi22, -theta[0] * g1 * su, -theta[0] * g2 * su])
         return np.asarray(table[self._a_tags])
 
     def _set_theta(self, theta: FloatArray) -> None:
@@ -409,6 +424,7 @@ class AxisMPC:
         q[:h] = -2.0 * rd * v
         q[1:h] -= 2.0 * (r[1:h] @ nd)
         q[0] += 2.0 * float(nd @ (x0_ - r[0]))
+        q[:h] *= self._su
         xs = q[h:].reshape(h, 2)
         xs[:] = -2.0 * (r[1 : h + 1] @ qd)  # Qd symmetric
         xs[:-1] -= 2.0 * np.outer(v[1:h], nd)
@@ -422,43 +438,60 @@ class AxisMPC:
         lo[0] += x0_[0] + phi12 * x0_[1]
         lo[1] += phi22 * x0_[1]
         hi[: 2 * h] = lo[: 2 * h]
-        lo[2 * h : 3 * h] = -self.accel_limit
-        hi[2 * h : 3 * h] = self.accel_limit
-        lo[2 * h : 2 * h + nf] = fixed
-        hi[2 * h : 2 * h + nf] = fixed
+        lo[2 * h : 3 * h] = -self.accel_limit / self._su
+        hi[2 * h : 3 * h] = self.accel_limit / self._su
+        lo[2 * h : 2 * h + nf] = fixed / self._su
+        hi[2 * h : 2 * h + nf] = fixed / self._su
         self._solver.update(q=q, l=lo, u=hi)
         if self._warm and self._last_x is not None:
             shift = 1 if tick is None or self._last_tick is None else tick - self._last_tick
             self._solver.warm_start(
                 x=self._shift_x(self._last_x, shift), y=self._shift_y(self._last_y, shift)
             )
-        try:
-            res = self._solver.solve(raise_error=False)
-        except Exception:
-            return self._fail("error", x0_, fixed, th, t0, 0)
-        self._last_tick = tick
-        status = _STATUS.get(int(res.info.status_val), "error")
-        iters = int(res.info.iter)
-        sol = np.array(res.x, dtype=float)
-        if status == "solved" and not np.isfinite(sol).all():
-            status = "error"
-        if status != "solved":
-            return self._fail(status, x0_, fixed, th, t0, iters)
+        iters = 0
+        for attempt in range(2):
+            try:
+                res = self._solver.solve(raise_error=False)
+            except Exception:
+                return self._fail("error", x0_, fixed, th, t0, iters)
+            finally:
+                if attempt:
+                    self._solver.update_settings(eps_abs=self._eps[0], eps_rel=self._eps[1])
+            self._last_tick = tick
+            status = _STATUS.get(int(res.info.status_val), "error")
+            iters += int(res.info.iter)
+            sol = np.array(res.x, dtype=float)
+            if status in _OK and not np.isfinite(sol).all():
+                status = "error"
+            if status not in _OK:
+                return self._fail(status, x0_, fixed, th, t0, iters)
+            u = np.clip(sol[:h] * self._su, -self.accel_limit, self.accel_limit)
+            u[:nf] = fixed
+            x = _rollout(x0_, u, th, self.dt)
+            if self._within_limits(x):
+                break
+            if attempt:
+                return self._fail("violates_limits", x0_, fixed, th, t0, iters)
+            # ADMM stopped at its tolerance on an active limit and polishing failed: refine
+            # once, from where it stopped, with tolerances a hundred times tighter
+            self._solver.update_settings(eps_abs=self._eps[0] * 1e-2, eps_rel=self._eps[1] * 1e-2)
         self._last_x = sol
         self._last_y = np.array(res.y, dtype=float)
-        u = np.clip(sol[:h], -self.accel_limit, self.accel_limit)
-        u[:nf] = fixed
-        x = _rollout(x0_, u, th, self.dt)
-        tol = self.constraint_tol
-        (plo, phi), vmax = self.position_limits, self.velocity_limit
-        if np.abs(x[1:, 1]).max() > vmax + tol or x[1:, 0].min() < plo - tol or x[1:, 0].max() > phi + tol:
-            return self._fail("inaccurate", x0_, fixed, th, t0, iters)
         elapsed = self.clock() - t0
         self.solves += 1
         if self.time_budget_s is not None and elapsed > self.time_budget_s:
             self.overruns += 1
             return self._braking("overrun", x0_, fixed, th, elapsed, iters)
-        return MPCResult(u, x, "solved", elapsed, iters)
+        return MPCResult(u, x, status, elapsed, iters)
+
+    def _within_limits(self, x: FloatArray) -> bool:
+        tol = self.constraint_tol
+        (plo, phi), vmax = self.position_limits, self.velocity_limit
+        return bool(
+            np.abs(x[1:, 1]).max() <= vmax + tol
+            and x[1:, 0].min() >= plo - tol
+            and x[1:, 0].max() <= phi + tol
+        )
 
     def _fail(
         self, status: str, x0: FloatArray, fixed: FloatArray, theta: FloatArray, t0: float, iters: int
