@@ -10,12 +10,15 @@ t >= 5 s), locally without a network, the RLS estimator (forgetting 0.98) feedin
    the ideal loop of DESIGN.md), the servo law (feedforward + LQI), servo + Kalman, MPC and
    MPC + Kalman. Baseline: the paper's LQR, same seeds (paired noise). Median and
    interquartile range over the seeds.
-2. An acceleration limit the reference needs more than: plant.accel_limit = 0.15 m/s^2,
-   below the sine's own peak A (2 pi f)^2 = 0.158 m/s^2 (and the drifting plant needs up to
-   about 0.46 m/s^2 to follow it). Ticks the plant clamps and the RMS error to the
-   reference, LQR against MPC.
+2. An acceleration limit the reference needs more than: plant.accel_limit = 0.25 m/s^2.
+   To follow the sine the drifting plant needs (r'' - theta2 r' - theta3) / theta1, up to
+   0.38 m/s^2, and more than 0.25 during 14 % of the evaluated time. Ticks the plant clamps
+   and the RMS error to the reference: LQR, servo (clamped at the controller, anti-windup)
+   and MPC (the limit in the QP).
 3. MPC solve time at H = 100 inside those loops: p50 / p99 / max of the CPU time of the
    thread per solve (update, solve, rollout, checks), and its wall time. Target p99 <= 2 ms.
+   Baseline, timed in the same run: the paper's predictor + LQR plan over the same horizon
+   (control.predictor.plan_fast, compiled), per state packet.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ from npcs.control.tracking import (
     servo_law_fast,
 )
 from npcs.plants.axis import make_plants
-from npcs.reference import ReferenceTable
+from npcs.reference import ReferenceTable, SineReference
 
 CONTROLLERS = ("lqr", "servo", "servo+kalman", "mpc", "mpc+kalman")
 
@@ -145,6 +148,26 @@ def closed_loop(
     return run
 
 
+def _plan_baseline_s(n: int) -> np.ndarray:
+    """CPU time of the paper's plan per state packet: predictor + LQR over H = 100 ticks."""
+    from npcs.control.predictor import plan_fast
+
+    ref = ReferenceTable(SineReference(0.1, 0.2), 0.008, 300).table
+    y = np.array([[0.01, 0.02, 0.0, 0.0]])
+    theta = np.array([[0.9, -0.2, 0.05]])
+    gain = axis_lqr_gain((1.0, 0.5), 0.1)
+    planned = np.zeros((1, 100))
+    out = np.empty((1, 100))
+    args = (y, theta, gain, 0.008, True, True, True, 0, 31, 0, planned, ref, out)
+    plan_fast(*args)
+    t = np.empty(n)
+    for i in range(n):
+        c0 = time.thread_time()
+        plan_fast(*args)
+        t[i] = time.thread_time() - c0
+    return t
+
+
 def _med_iqr(v: list[float], scale: float = 1e3) -> str:
     q1, q2, q3 = np.percentile(np.asarray(v) * scale, [25, 50, 75])
     return f"{q2:8.3f}  [{q1:.3f}, {q3:.3f}]"
@@ -198,7 +221,8 @@ def main() -> None:
     if not args.skip_limited:
         lim = 0.25
         print(
-            f"\n2. accel_limit = {lim} m/s^2 (the sine alone needs 0.158): clamped ticks, RMS / max error [mm]"
+            f"\n2. accel_limit = {lim} m/s^2 (following the sine needs up to 0.38): clamped ticks, "
+            "RMS / max error [mm], median [IQR]"
         )
         kwl = {**kw, "accel_limit": lim}
         for c in ("lqr", "servo", "mpc"):
@@ -220,7 +244,12 @@ def main() -> None:
         for name, v in (("CPU ", cpu), ("wall", wall)):
             p50, p99 = np.percentile(v, [50, 99])
             print(f"   {name} p50 {p50:.3f}  p99 {p99:.3f}  max {v.max():.3f}")
-        print(f"   failed or inaccurate solves: {sum(r.mpc_failures for r in mpc_runs)}")
+        print(f"   failed solves (braking sent): {sum(r.mpc_failures for r in mpc_runs)}")
+        base = _plan_baseline_s(2000) * 1e3
+        print(
+            f"   baseline: predictor + LQR plan over H = 100 (plan_fast) CPU p50 {np.median(base):.4f} ms; "
+            f"MPC p50 / baseline p50 = {np.median(cpu) / np.median(base):.0f}"
+        )
 
 
 if __name__ == "__main__":
