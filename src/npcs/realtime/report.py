@@ -151,7 +151,10 @@ def assemble(
         "brake_ticks": pc.get("brake_ticks", 0),
         "brake_trips": pc.get("brake_trips", 0),
         "clamped_ticks": pc.get("clamped_ticks", 0),
+        "nonfinite_inputs": pc.get("nonfinite_inputs", 0),
         "horizon_overruns": csum["horizon_overruns"],
+        "unanswered_states": csum["unanswered_states"],
+        "nonfinite_plans": csum["nonfinite_plans"],
         **plant.plant_counters,
     }
     metrics = compute_metrics(
@@ -173,6 +176,8 @@ def assemble(
             "controller_bytes_per_s",
             "old_states",
             "horizon_overruns",
+            "unanswered_states",
+            "nonfinite_plans",
         ):
             metrics[key] = None
     lat50, lat99, latmax = percentiles(plant.lateness, (50.0, 99.0, 100.0))
