@@ -178,15 +178,14 @@ def _run_realtime(specs: list[Any], store: Any, *, progress: bool | None) -> Any
             tb.down()
 
 
-def _print_claims(claims: list[Any], evidence_width: int = 100) -> None:
-    """One line per claim; the evidence cut at a word, with an ellipsis, to fit a terminal."""
+def _print_claims(claims: list[Any], width: int = 110) -> None:
     import textwrap
 
-    width = max(len(c.key) for c in claims)
-    vwidth = max(len(c.verdict) for c in claims)
+    key_width = max(len(c.key) for c in claims)
+    verdict_width = max(len(c.verdict) for c in claims)
     for c in claims:
-        ev = textwrap.shorten(c.evidence, evidence_width, placeholder=" …")
-        print(f"  {c.key:<{width}}  {c.verdict:<{vwidth}}  {ev}")
+        evidence = textwrap.shorten(c.evidence, width, placeholder=" …")
+        print(f"  {c.key:<{key_width}}  {c.verdict:<{verdict_width}}  {evidence}")
 
 
 def _print_report_paths(out: Path) -> None:
