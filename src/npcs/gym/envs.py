@@ -161,7 +161,7 @@ class NetworkedPlantEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     def _observation(self, newest: tuple[int, np.ndarray], now: int) -> np.ndarray:
         tick, y = newest
-        ref = self.reference.at([tick * self.dt])[:, 0, :]
+        ref = self.reference.at([tick * self.dt])[:, 0, :2]  # position and velocity
         per_axis = np.concatenate([np.asarray(y, dtype=float), ref], axis=1).ravel()
         return np.append(per_axis, (now - tick) * self.dt)
 
