@@ -125,9 +125,11 @@ def test_fast_equals_plain(seed: int, n: int, accel_std: float, noise: tuple[flo
         fn(x, p, y, u, theta, DT, accel_std, np.asarray(noise), inn)
         out.append((x, p, inn))
     (xp, pp, ip), (xf, pf, if_) = out
-    np.testing.assert_allclose(xf, xp, rtol=1e-12, atol=1e-15)
+    # states of order 0.1 m: agreement to 1e-12 of that scale (a gain near one, with no
+    # measurement noise, cancels most digits of the update)
+    np.testing.assert_allclose(xf, xp, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(pf, pp, rtol=1e-9, atol=1e-20)
-    np.testing.assert_allclose(if_, ip, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(if_, ip, rtol=1e-12, atol=1e-12)
 
 
 def test_gap_is_predicted_with_the_sent_inputs() -> None:

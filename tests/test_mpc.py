@@ -192,23 +192,25 @@ def test_infeasible_solve_brakes() -> None:
 
 
 class _SlowClock:
-    """Advances 10 ms on every reading: every solve looks late."""
+    """Advances 100 ms on every reading: every solve looks late."""
 
     def __init__(self) -> None:
         self.t = 0.0
 
     def __call__(self) -> float:
-        self.t += 0.01
+        self.t += 0.1
         return self.t
 
 
 def test_late_solve_brakes() -> None:
-    mpc = AxisMPC(horizon=H, dt=DT, time_budget_s=0.005, clock=_SlowClock())
+    # a budget OSQP's own (real) clock never reaches on a loaded machine, and a clock that says
+    # every solve took longer than it
+    mpc = AxisMPC(horizon=H, dt=DT, time_budget_s=0.05, clock=_SlowClock())
     theta = np.array([0.9, -0.2, 0.05])
     x0 = np.array([0.05, 0.3])
     res = mpc.solve(x0, np.zeros((H + 1, 2)), theta, u_fixed=[0.1])
     assert res.status == "overrun"
-    assert res.solve_time_s > 0.005
+    assert res.solve_time_s > 0.05
     _check_braking(res, mpc, x0, theta, np.array([0.1]))
     assert mpc.overruns == 1
 
