@@ -14,8 +14,8 @@ from rosbags.highlevel import AnyReader
 
 from npcs.config import load_config
 from npcs.export import TOPICS, UR_JOINT_NAMES, export_mcap
+from npcs.result import read_trace, write_run
 from npcs.sim.offline import simulate
-from npcs.sim.store import read_trace, write_run
 
 
 def _read_back(bag: Path) -> dict[str, list[tuple[int, object]]]:

@@ -21,7 +21,6 @@ from npcs.network.netem import (
     sample_delays,
     sample_gemodel,
 )
-from npcs.sim.fast import fast_supported
 from npcs.sim.offline import simulate
 
 TC_TABLES = Path("/usr/lib/x86_64-linux-gnu/tc")
@@ -204,23 +203,22 @@ def test_gemodel_defaults_are_netems() -> None:
 # ---------------------------------------------------------------------- in a run
 
 
-def test_netem_channels_run_on_the_object_engine_deterministically() -> None:
+def test_netem_channels_run_deterministically_and_alike_on_both_engines() -> None:
     sets = [
         "sim.duration_s=8", "network.forward.delay.netem=60ms 20ms 25% distribution paretonormal",
         "network.feedback.delay.netem=40ms 10ms", "network.feedback.loss.kind=gemodel",
         "network.feedback.loss.p=0.02", "network.feedback.loss.r=0.25",
     ]  # fmt: skip
     cfg = load_config(None, sets)
-    assert not fast_supported(cfg)
     a, b = simulate(cfg), simulate(cfg)
+    o = simulate(load_config(None, [*sets, "sim.engine=objects"]))
     for name in a.trace:
         assert np.array_equal(a.trace[name], b.trace[name], equal_nan=True), name
+        assert np.array_equal(a.trace[name], o.trace[name], equal_nan=True), name
     m = a.metrics
     assert not m["diverged"]
     lost = 1 - m["state_packets_delivered"] / m["state_packets_sent"]
     assert lost == pytest.approx(GEModel(0.02, 0.25).loss_rate, abs=0.04)
     assert m["mean_feedback_delay_s"] == pytest.approx(0.04, abs=0.003)  # uniform +-10 ms around 40 ms
-    with pytest.raises(ConfigError):
-        simulate(load_config(None, [*sets, "sim.engine=compiled"]))
     c = simulate(load_config(None, [*sets, "sim.seed=1"]))
     assert not np.array_equal(a.trace["feedback_delay"], c.trace["feedback_delay"], equal_nan=True)

@@ -7,10 +7,12 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from npcs.control.estimator import RLSEstimator, rls_update_fast, rls_update_plain
+from npcs.control.estimator import RLSEstimator, rls_update_plain
 from npcs.control.lqr import axis_lqr_gain
-from npcs.control.predictor import plan_fast, plan_plain
+from npcs.control.predictor import plan_plain
 from npcs.model import zoh_step
+from npcs.rules import plan as plan_fast
+from npcs.rules import rls_step as rls_update_fast
 
 GAIN = axis_lqr_gain((1.0, 0.5), 0.1)
 DT = 0.008

@@ -24,9 +24,9 @@ from npcs.network.auth import PacketGuard, generate_key
 from npcs.network.channel import make_delay
 from npcs.network.wire import CONTROL, STATE, ControlPacket, StatePacket
 from npcs.realtime import REALTIME_KEYS, LoopbackRun
+from npcs.result import read_trace, write_run
 from npcs.seeding import stream
 from npcs.sim.offline import simulate
-from npcs.sim.store import read_trace, write_run
 
 RSS_FACTOR = 3.0
 

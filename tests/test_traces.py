@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from npcs.config import ConfigError, load_config
+from npcs.config import load_config
 from npcs.network.channel import make_channel
 from npcs.network.delay import TraceDelay, TraceError
-from npcs.sim.fast import fast_supported
 from npcs.sim.offline import simulate
 from npcs.traces import Trace, read_trace, trace_stats, write_trace
 from npcs.traces.model import TraceFormatError
@@ -74,20 +73,18 @@ def test_the_channel_drops_what_the_trace_lost(tmp_path: Path) -> None:
     assert ch.lost == 100 and ch.sent == 400
 
 
-def test_a_trace_with_loss_runs_on_the_object_engine(tmp_path: Path) -> None:
+def test_a_trace_with_loss_runs_alike_on_both_engines(tmp_path: Path) -> None:
     f = tmp_path / "t.csv"
     rows = ["send_time_s,delay_s,lost"] + [f"{k * 0.05:.2f},0.05,{int(k % 10 == 3)}" for k in range(200)]
     f.write_text("\n".join(rows) + "\n")
     sets = ["sim.duration_s=8", "network.feedback.delay.kind=trace", f"network.feedback.delay.path={f}"]
-    cfg = load_config(None, sets)
-    assert not fast_supported(cfg)
-    m = simulate(cfg).metrics
+    a = simulate(load_config(None, [*sets, "sim.engine=compiled"]))
+    b = simulate(load_config(None, [*sets, "sim.engine=objects"]))
+    for name in a.trace:
+        assert np.array_equal(a.trace[name], b.trace[name], equal_nan=True), name
+    m = a.metrics
     # a tenth of the trace is lost: a tenth of the state packets (within the holds' granularity)
     assert 1 - m["state_packets_delivered"] / m["state_packets_sent"] == pytest.approx(0.1, abs=0.01)
-    with pytest.raises(ConfigError):
-        simulate(load_config(None, [*sets, "sim.engine=compiled"]))
-    f.write_text("\n".join(r.rsplit(",", 1)[0] for r in rows) + "\n")  # no lost column
-    assert fast_supported(load_config(None, sets))
 
 
 def test_write_and_read_round_trip(tmp_path: Path) -> None:

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import subprocess
 import sys
 
 import numpy as np
@@ -22,8 +25,9 @@ from npcs.plants.rtde import (
     matrix_to_rotvec,
     rotvec_to_matrix,
 )
-from npcs.plants.ur import make_path_reference, start_configuration
+from npcs.plants.ur import start_configuration
 from npcs.plants.ur5_model import TOOL_DOWN, DHKinematics, forward_kinematics, geometric_jacobian
+from npcs.reference import make_reference
 from npcs.sim.offline import simulate
 
 DT = 0.008
@@ -121,7 +125,7 @@ def rtde_cfg(*overrides: str) -> Config:
 
 
 def start_q(cfg: Config) -> np.ndarray:
-    _, q0 = start_configuration(cfg, make_path_reference(cfg))
+    _, q0 = start_configuration(cfg, make_reference(cfg))
     return q0
 
 
@@ -345,13 +349,41 @@ def test_rotation_vector_round_trip() -> None:
     np.testing.assert_allclose(rotvec_to_matrix(half), TOOL_DOWN, atol=1e-12)
 
 
-def test_dry_run_through_the_simulated_robot() -> None:
-    # the whole adapter path (limits, speedL, watchdog) on the MuJoCo arm, inside the offline runner
-    r = simulate(load_config(None, ["plant.kind=ur5_rtde", "plant.ur.host=sim", "sim.duration_s=8"]))
-    m = r.metrics
+def test_offline_runner_refuses_a_robot_adapter() -> None:
+    # unpaced, the offline runner would send speedL at loop speed: a robot only runs in real time
+    from npcs.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"plant\.kind: 'ur5_rtde' drives a real robot.*npcs realtime"):
+        simulate(load_config(None, ["plant.kind=ur5_rtde", "plant.ur.host=sim", "sim.duration_s=8"]))
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "npcs.cli",
+            "simulate",
+            "--set",
+            "plant.kind=ur5_rtde",
+            "--set",
+            "plant.ur.host=sim",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+
+
+def test_dry_run_through_the_simulated_robot_in_real_time() -> None:
+    # the whole adapter path (limits, speedL, watchdog) on the MuJoCo arm, paced by npcs realtime
+    env = {k: v for k, v in os.environ.items() if k != "NPCS_KEY"}
+    p = subprocess.run(
+        [sys.executable, "-m", "npcs.cli", "realtime", "--json", "--duration", "6",
+         "--set", "plant.kind=ur5_rtde", "--set", "plant.ur.host=sim", "--set", "sim.eval_start_s=3"],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    m = json.loads(p.stdout)
     assert not m["diverged"] and m["refused_ticks"] == 0 and m["command_failures"] == 0
     assert m["rss"] < 0.01
-    assert np.isnan(r.trace["theta1_x"]).all()
 
 
 def test_tool_reports_and_moves_to_start(capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,12 +1,13 @@
 """npcs: networked predictive control of robot arms.
 
-The core (``config``, ``model``, ``control``, ``network``) is pure and clock-free; the
-runners (``sim`` offline, ``realtime`` over UDP, ``testbed`` in network namespaces) drive
-the same control unit and delay compensator.
+The core (``config``, ``model``, ``control``, ``network``, the compiled ``rules``) is pure and
+clock-free; the runners (``sim`` offline, ``realtime`` over UDP, ``testbed`` in network
+namespaces) drive the same rules.
 """
 
 from .config import Config, ConfigError, load_config
-from .sim.offline import RunResult, simulate
+from .result import RunResult
+from .sim.offline import simulate
 
 __all__ = ["Config", "ConfigError", "load_config", "simulate", "RunResult", "__version__"]
 

@@ -11,7 +11,7 @@ import json
 import os
 import select
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -81,7 +81,7 @@ def _count(delivered: Any, sent: Any) -> str:
     return f"{delivered}/{sent} delivered"
 
 
-def _print_summary(metrics: dict[str, Any], stream: Any = None) -> None:
+def _print_summary(metrics: Mapping[str, Any], stream: Any = None) -> None:
     def f(v: Any, fmt: str) -> str:
         return "n/a" if v is None else format(v, fmt)
 
@@ -113,8 +113,8 @@ def _print_summary(metrics: dict[str, Any], stream: Any = None) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from .result import json_ready, write_run
     from .sim.offline import simulate
-    from .sim.store import json_ready, write_run
 
     cfg = _load(args)
     ensure_out_dir(args.out)

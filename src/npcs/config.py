@@ -309,8 +309,9 @@ class ControllerConfig(_Model):
     """RTT assumed before the first measurement arrives."""
     rtt_smoothing: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 1.0
     """Weight of a new RTT sample in the running estimate (1 = use the newest sample)."""
-    numerics: Literal["fast", "plain"] = "fast"
-    """'fast' uses the compiled kernels, 'plain' the readable numpy reference they are tested against."""
+    numerics: Literal["fast"] = "fast"
+    """Kept so that configs written by earlier versions load: the compiled rules are the only
+    implementation ('plain', the numpy forms, remain as the tests' oracles)."""
 
     @model_validator(mode="after")
     def _margin_fits_horizon(self) -> ControllerConfig:

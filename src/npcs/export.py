@@ -45,7 +45,7 @@ TOPICS = {
 
 def _read_run(run_dir: Path) -> tuple[Any, dict[str, np.ndarray]]:
     from .config import ConfigError, load_config
-    from .sim.store import read_trace
+    from .result import read_trace
 
     if not (run_dir / "trace.parquet").is_file() or not (run_dir / "config.toml").is_file():
         raise UsageError(

@@ -8,10 +8,16 @@ acceleration forward through the model (control/tracking.py).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+if TYPE_CHECKING:
+    from .config import Config
+
 __all__ = [
+    "make_reference",
     "Reference",
     "SineReference",
     "ReferenceTable",
@@ -157,3 +163,15 @@ class ReferenceTable:
             n = max(tick + 1, 2 * self.n_ticks)
             self.table = np.ascontiguousarray(self.reference.at(np.arange(n) * self.time_step))
         return self.table
+
+
+def make_reference(cfg: Config) -> Reference:
+    """The reference of a run's config: the sine on one axis for the axis plant; for a 3-D
+    plant (the arm) the circle, or the sine along the plane's ``e1``."""
+    rc = cfg.reference
+    if cfg.plant.kind == "axis":
+        return SineReference(rc.amplitude_m, rc.frequency_hz)
+    circle = CircleReference(rc.centre_m, rc.normal, rc.amplitude_m, rc.frequency_hz)
+    if rc.kind == "sine":
+        return LineSineReference(rc.centre_m, circle.e1, rc.amplitude_m, rc.frequency_hz)
+    return circle

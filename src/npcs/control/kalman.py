@@ -32,7 +32,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from ..model import linear_model, zoh_coefficients
-from .predictor import _zoh
+from ._zoh_numba import _zoh
 
 __all__ = [
     "DEFAULT_ACCEL_STD",

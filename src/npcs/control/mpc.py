@@ -36,8 +36,8 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from ..model import NOMINAL_THETA, zoh_coefficients
+from ._zoh_numba import _zoh
 from .lqr import axis_discrete_lqr
-from .predictor import _zoh
 
 __all__ = ["AxisMPC", "MPCResult", "braking_sequence"]
 

@@ -19,21 +19,18 @@ the inputs already sent (``use_old_control``) or, without it, whatever the plan 
 The model step is either one RK4 step of ``x' = f(x, u, theta_hat)``, bias included
 (``integrator``), or the ZOH-discretised linear model ``Phi x + Gamma u`` without the bias.
 
-Two forms compute the same plan: :func:`plan_plain`, readable numpy on 2-vectors and the
-reference, and :func:`plan_fast`, compiled scalar code; tests hold them to 1e-12.
+The rule every runner drives is compiled (:func:`npcs.rules.plan`, ``predictor.pxi``);
+:func:`plan_plain` is the readable numpy form it is tested against (to 1e-12).
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from ..model import linear_model, rk4_step
 
-__all__ = ["plan_plain", "plan_fast"]
+__all__ = ["plan_plain"]
 
 FloatArray = NDArray[np.float64]
 
@@ -112,95 +109,3 @@ def _step(
         return rk4_step(x, u, theta, dt)
     phi, gamma = model
     return np.asarray(phi @ x + gamma * u)
-
-
-@njit(cache=True, nogil=True)
-def _zoh(theta2: float, dt: float) -> tuple[float, float, float, float]:  # pragma: no cover
-    z = theta2 * dt
-    if abs(z) < 1e-2:
-        g2 = dt * (1 + z * (1 / 2 + z * (1 / 6 + z * (1 / 24 + z * (1 / 120 + z / 720)))))
-        g1 = dt * dt * (1 / 2 + z * (1 / 6 + z * (1 / 24 + z * (1 / 120 + z * (1 / 720 + z / 5040)))))
-    else:
-        em1 = math.expm1(z)
-        g2 = em1 / theta2
-        g1 = (em1 - z) / (theta2 * theta2)
-    return g2, math.exp(z), g1, g2
-
-
-@njit(cache=True, nogil=True)
-def plan_fast(
-    y: FloatArray,
-    theta: FloatArray,
-    gain: FloatArray,
-    dt: float,
-    integrator: bool,
-    use_predictor: bool,
-    use_old_control: bool,
-    delayed_lqr: bool,
-    m: int,
-    a: int,
-    s: int,
-    planned: FloatArray,
-    ref: FloatArray,
-    out: FloatArray,
-) -> None:  # pragma: no cover - compiled; tested against plan_plain
-    """Compiled form of :func:`plan_plain`, same arguments and result."""
-    n_axes, width = out.shape
-    end = s + width
-    k1 = gain[0]
-    k2 = gain[1]
-    h = 0.5 * dt
-    for ax in range(n_axes):
-        t1 = theta[ax, 0]
-        t2 = theta[ax, 1]
-        t3 = theta[ax, 2]
-        p12, p22, g1, g2 = _zoh(t2, dt)
-        g1 *= t1
-        g2 *= t1
-        if use_predictor:
-            x1 = y[ax, 0]
-            x2 = y[ax, 1]
-            first = m
-            start_closed = a if use_old_control else m
-        elif delayed_lqr:
-            u0 = -(k1 * (y[ax, 0] - ref[ax, m, 0]) + k2 * (y[ax, 1] - ref[ax, m, 1]))
-            for j in range(width):
-                out[ax, j] = u0
-            continue
-        else:
-            for j in range(s, a):
-                if use_old_control:
-                    out[ax, j - s] = planned[ax, j - m]
-                else:
-                    out[ax, j - s] = -(k1 * (y[ax, 0] - ref[ax, j, 0]) + k2 * (y[ax, 1] - ref[ax, j, 1]))
-            x1 = y[ax, 0]
-            x2 = y[ax, 1]
-            first = a
-            start_closed = a
-        for j in range(first, end):
-            if j < start_closed:
-                u = planned[ax, j - m]
-            else:
-                u = -(k1 * (x1 - ref[ax, j, 0]) + k2 * (x2 - ref[ax, j, 1]))
-            if j >= s:
-                out[ax, j - s] = u
-            if integrator:
-                # RK4 on x1' = x2, x2' = t1 u + t2 x2 + t3, same operation order as rk4_step
-                # (the position components of the stages are not needed: f1 = x2)
-                d1 = x2
-                e1 = t1 * u + t2 * x2 + t3
-                a2 = x2 + h * e1
-                d2 = a2
-                e2 = t1 * u + t2 * a2 + t3
-                b2 = x2 + h * e2
-                d3 = b2
-                e3 = t1 * u + t2 * b2 + t3
-                c2 = x2 + dt * e3
-                d4 = c2
-                e4 = t1 * u + t2 * c2 + t3
-                x1 = x1 + (dt / 6.0) * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
-                x2 = x2 + (dt / 6.0) * (e1 + 2.0 * e2 + 2.0 * e3 + e4)
-            else:
-                n1 = x1 + p12 * x2 + g1 * u
-                x2 = p22 * x2 + g2 * u
-                x1 = n1

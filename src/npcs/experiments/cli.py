@@ -49,7 +49,7 @@ def _check_exec(args: argparse.Namespace) -> None:
 
 
 def _write_meta(out: Path, meta: dict[str, Any]) -> None:
-    from ..sim.store import atomic_write_text
+    from ..result import atomic_write_text
 
     atomic_write_text(out / "meta.json", json.dumps(meta, indent=2) + "\n")
 
@@ -134,7 +134,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     _write_meta(out, {**meta, "command": command})
     from ..config import config_to_toml
     from ..report.build import BASE_CONFIG
-    from ..sim.store import atomic_write_text
+    from ..result import atomic_write_text
 
     atomic_write_text(out / BASE_CONFIG, config_to_toml(base_cfg))
     claims, _ = build_report(out, command=command, meta=meta, base=base_cfg)

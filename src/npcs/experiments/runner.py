@@ -34,8 +34,8 @@ def run_one(payload: dict[str, Any]) -> dict[str, Any]:
 
             rec["metrics"] = run_testbed(cfg, keep_up=True, name=payload.get("testbed_name", "npcs-tb"))
         else:
-            result = simulate(cfg)
-            rec["metrics"] = result.metrics
+            result = simulate(cfg, trace=bool(payload["keep_trace"]))
+            rec["metrics"] = result.metrics.as_dict()
             trace = result.trace if payload["keep_trace"] else None
         rec["error"] = None
     except Exception as err:  # recorded, the sweep goes on

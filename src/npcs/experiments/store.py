@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from ..config import Config, config_to_dict
-from ..sim.store import json_ready
+from ..result import json_ready
 
 __all__ = ["RunSpec", "ResultStore", "run_id"]
 

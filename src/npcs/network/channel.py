@@ -1,6 +1,8 @@
 """A one-way channel: delay function, loss model, and optionally a rate-limited drop-tail queue.
 
-``transmit(t_send, n_bytes)`` returns the arrival time or None when the packet is lost.
+``transmit(t_send, n_bytes)`` returns the arrival time or None when the packet is lost. The
+rule is compiled once (:mod:`npcs.rules`, ``channel.pxi``) and shared by the offline engines,
+the real-time relay and the testbed's link emulator; this module builds it from a config.
 Reordering is not modelled separately: it falls out of a delay that falls faster than time
 passes between two sends.
 """
@@ -10,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import NETEM_KINDS, ChannelConfig, Config, DelayConfig, LossConfig
+from ..rules import ChannelCore
 from ..seeding import stream
 from .delay import ConstantDelay, DelayFunction, SumOfSinesDelay, TraceDelay
 from .loss import BernoulliLoss, GilbertElliottLoss, LossModel, NoLoss
@@ -17,8 +20,9 @@ from .loss import BernoulliLoss, GilbertElliottLoss, LossModel, NoLoss
 __all__ = ["Channel", "channel_streams", "make_channel", "make_channels", "make_delay", "make_loss"]
 
 
-class Channel:
-    """Delay + loss (+ serialisation at ``rate_bps`` behind a queue of ``queue_bytes``).
+class Channel(ChannelCore):
+    """Delay + loss (+ serialisation at ``rate_bps`` behind a queue of ``queue_bytes``): the
+    channel rule (:class:`npcs.rules.ChannelCore`) with the delay and loss it was built from.
 
     Parameters
     ----------
@@ -28,6 +32,10 @@ class Channel:
         Capacity [bit/s]; None for none.
     queue_bytes : int or None
         Bytes that may wait for the link; a packet that does not fit is dropped.
+    keep_order : bool
+        Never deliver a packet before one that entered earlier.
+    origin : float
+        The time that is ``t = 0`` of the delay function [s].
     """
 
     def __init__(
@@ -37,34 +45,19 @@ class Channel:
         *,
         rate_bps: float | None = None,
         queue_bytes: int | None = None,
+        keep_order: bool = False,
+        origin: float = 0.0,
     ) -> None:
+        super().__init__(
+            **delay.rule_kwargs(),
+            **loss.channel_kwargs(),
+            rate_bps=0.0 if rate_bps is None else float(rate_bps),
+            queue_bytes=0.0 if queue_bytes is None or rate_bps is None else float(queue_bytes),
+            keep_order=keep_order,
+            origin=origin,
+        )
         self.delay = delay
         self.loss = loss
-        self.rate_bps = rate_bps
-        self.queue_bytes = queue_bytes
-        self._busy_until = 0.0
-        self.sent = 0
-        self.lost = 0
-        self.queue_drops = 0
-        self.bytes_sent = 0
-
-    def transmit(self, t_send: float, n_bytes: int) -> float | None:
-        self.sent += 1
-        self.bytes_sent += n_bytes
-        if self.loss.lost() or self.delay.lost_at(t_send):  # the loss model draws for every packet
-            self.lost += 1
-            return None
-        depart = t_send
-        if self.rate_bps is not None:
-            start = self._busy_until if self._busy_until > t_send else t_send
-            if self.queue_bytes is not None:
-                backlog = (start - t_send) * self.rate_bps / 8.0
-                if backlog + n_bytes > self.queue_bytes:
-                    self.queue_drops += 1
-                    return None
-            depart = start + n_bytes * 8.0 / self.rate_bps
-            self._busy_until = depart
-        return depart + self.delay.at(t_send)
 
 
 def make_delay(cfg: DelayConfig, rng: np.random.Generator) -> DelayFunction:

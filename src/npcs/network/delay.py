@@ -1,6 +1,8 @@
 """One-way delay functions ``d(t)``: constant, the paper's sum of sines, or a measured trace.
 
-Delays are evaluated at the send time ``t`` and are never negative.
+Delays are evaluated at the send time ``t`` and are never negative. These classes describe a
+delay (its parameters, drawn from a seed); evaluating it is the channel rule's
+(:class:`npcs.rules.ChannelCore`), which ``at``/``at_array`` call as every engine does.
 """
 
 from __future__ import annotations
@@ -8,6 +10,7 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,8 +30,29 @@ FloatArray = NDArray[np.float64]
 class DelayFunction:
     """``at(t)`` for one send time, ``at_array(t)`` for many; both in seconds."""
 
-    def at(self, t: float) -> float:  # pragma: no cover - interface
-        raise NotImplementedError
+    _core: Any = None
+
+    def channel_kwargs(self) -> dict[str, Any]:
+        """The delay's part of a :class:`npcs.rules.ChannelCore`'s parameters (a subclass
+        that defines its own ``at`` is called through it, as a Python function)."""
+        from ..rules import DELAY_KINDS
+
+        return {"delay_kind": DELAY_KINDS["callable"], "delay_fn": self.at}
+
+    def rule_kwargs(self) -> dict[str, Any]:
+        if type(self).at is not DelayFunction.at:
+            return DelayFunction.channel_kwargs(self)
+        return self.channel_kwargs()
+
+    def _evaluator(self) -> Any:
+        if self._core is None:
+            from ..rules import ChannelCore
+
+            self._core = ChannelCore(**self.rule_kwargs())
+        return self._core
+
+    def at(self, t: float) -> float:
+        return float(self._evaluator().delay_at(float(t)))
 
     def lost_at(self, t: float) -> bool:
         """Whether a packet sent at ``t`` is lost by the delay's own record (a trace's
@@ -36,7 +60,7 @@ class DelayFunction:
         return False
 
     def at_array(self, t: FloatArray) -> FloatArray:
-        return np.array([self.at(float(x)) for x in np.asarray(t, dtype=float)])
+        return np.asarray(self._evaluator().delay_at_array(np.asarray(t, dtype=float)), dtype=float)
 
     @property
     def mean_s(self) -> float:  # pragma: no cover - interface
@@ -50,11 +74,10 @@ class ConstantDelay(DelayFunction):
             raise ValueError(f"delay must be finite and >= 0, got {delay_s}")
         self.delay = float(delay_s)
 
-    def at(self, t: float) -> float:
-        return self.delay
+    def channel_kwargs(self) -> dict[str, Any]:
+        from ..rules import DELAY_KINDS
 
-    def at_array(self, t: FloatArray) -> FloatArray:
-        return np.full(np.shape(t), self.delay)
+        return {"delay_kind": DELAY_KINDS["constant"], "base": self.delay}
 
     @property
     def mean_s(self) -> float:
@@ -94,26 +117,22 @@ class SumOfSinesDelay(DelayFunction):
         self.omegas: FloatArray = np.asarray(2.0 * np.pi * base_freq_hz * 1.2**i, dtype=np.float64)
         self.amplitudes: FloatArray = np.asarray(c / 1.2**i, dtype=np.float64)
         self.phases: FloatArray = rng.uniform(0.0, 2.0 * np.pi, n_freqs)
-        self._terms = list(
-            zip(self.omegas.tolist(), self.phases.tolist(), self.amplitudes.tolist(), strict=True)
-        )
 
     @property
     def bound_s(self) -> float:
         """Hard bound on ``|d(t) - a0|``: the sum of the amplitudes, 1.77 d."""
         return float(self.amplitudes.sum())
 
-    def at(self, t: float) -> float:
-        sin = math.sin
-        d = self.base
-        for w, p, a in self._terms:
-            d += a * sin(w * t + p)
-        return d if d > 0.0 else 0.0
+    def channel_kwargs(self) -> dict[str, Any]:
+        from ..rules import DELAY_KINDS
 
-    def at_array(self, t: FloatArray) -> FloatArray:
-        t = np.asarray(t, dtype=float)
-        d = self.base + np.sin(np.multiply.outer(t, self.omegas) + self.phases) @ self.amplitudes
-        return np.maximum(d, 0.0)
+        return {
+            "delay_kind": DELAY_KINDS["sines"],
+            "base": self.base,
+            "omegas": self.omegas,
+            "phases": self.phases,
+            "amplitudes": self.amplitudes,
+        }
 
     @property
     def mean_s(self) -> float:
@@ -217,17 +236,16 @@ class TraceDelay(DelayFunction):
             lost.append(is_lost)
         return cls(np.array(times), np.array(delays), source=str(p), lost=np.array(lost, dtype=bool))
 
-    def at(self, t: float) -> float:
-        return float(np.interp(t, self.times, self.delays))
+    def channel_kwargs(self) -> dict[str, Any]:
+        from ..rules import DELAY_KINDS
 
-    def at_array(self, t: FloatArray) -> FloatArray:
-        return np.interp(np.asarray(t, dtype=float), self.times, self.delays)
+        kw: dict[str, Any] = {"delay_kind": DELAY_KINDS["trace"], "times": self.times, "delays": self.delays}
+        if self.has_loss:
+            kw.update(lost_times=self.row_times, lost_flags=self.lost)
+        return kw
 
     def lost_at(self, t: float) -> bool:
-        if not self.has_loss:
-            return False
-        i = int(np.searchsorted(self.row_times, t, side="right")) - 1
-        return bool(self.lost[max(i, 0)])
+        return bool(self._evaluator().lost_in_trace(float(t)))
 
     @property
     def mean_s(self) -> float:

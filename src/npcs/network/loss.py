@@ -1,45 +1,41 @@
 """Packet loss models: none, Bernoulli, and Gilbert-Elliott bursts.
 
 Each draws from its own ``numpy.random.Generator`` in blocks, so a seed fixes which packets
-are lost whatever else the run does.
+are lost whatever else the run does. These classes describe a loss model; the draws are the
+channel rule's (:class:`npcs.rules.ChannelCore`), which ``lost()`` calls as every engine does.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 __all__ = ["LossModel", "NoLoss", "BernoulliLoss", "GilbertElliottLoss"]
-
-_BLOCK = 4096
 
 
 class LossModel:
     """``lost()`` answers, packet by packet, whether this one is dropped."""
 
     rate: float = 0.0
+    _core: Any = None
 
-    def lost(self) -> bool:  # pragma: no cover - interface
-        raise NotImplementedError
+    def channel_kwargs(self) -> dict[str, Any]:
+        """The loss's part of a :class:`npcs.rules.ChannelCore`'s parameters."""
+        return {}
+
+    def lost(self) -> bool:
+        """Draw the next packet's fate (a model of its own: it does not share the draws of a
+        channel built from it)."""
+        if self._core is None:
+            from ..rules import ChannelCore
+
+            self._core = ChannelCore(**self.channel_kwargs())
+        return bool(self._core.lost_next())
 
 
 class NoLoss(LossModel):
-    def lost(self) -> bool:
-        return False
-
-
-class _Uniforms:
-    def __init__(self, rng: np.random.Generator) -> None:
-        self._rng = rng
-        self._buf: list[float] = []
-        self._i = 0
-
-    def next(self) -> float:
-        if self._i >= len(self._buf):
-            self._buf = self._rng.random(_BLOCK).tolist()
-            self._i = 0
-        v = self._buf[self._i]
-        self._i += 1
-        return v
+    pass
 
 
 class BernoulliLoss(LossModel):
@@ -49,10 +45,12 @@ class BernoulliLoss(LossModel):
         if not 0.0 <= rate < 1.0:
             raise ValueError(f"loss rate must be in [0, 1), got {rate}")
         self.rate = float(rate)
-        self._u = _Uniforms(rng)
+        self.rng = rng
 
-    def lost(self) -> bool:
-        return self._u.next() < self.rate
+    def channel_kwargs(self) -> dict[str, Any]:
+        from ..rules import LOSS_KINDS
+
+        return {"loss_kind": LOSS_KINDS["bernoulli"], "rate": self.rate, "rng": self.rng}
 
 
 class GilbertElliottLoss(LossModel):
@@ -60,7 +58,7 @@ class GilbertElliottLoss(LossModel):
 
     Parameterised by the long-run ``rate`` (the bad state's stationary probability) and the
     ``mean_burst`` length in packets (the bad state's mean stay): ``p_bg = 1 / mean_burst``
-    and ``p_gb = rate p_bg / (1 - rate)``.
+    and ``p_gb = rate p_bg / (1 - rate)``; the chain starts in its stationary distribution.
     """
 
     def __init__(self, rate: float, mean_burst: float, rng: np.random.Generator) -> None:
@@ -72,13 +70,14 @@ class GilbertElliottLoss(LossModel):
         self.mean_burst = float(mean_burst)
         self.p_bad_to_good = 1.0 / mean_burst
         self.p_good_to_bad = min(1.0, rate * self.p_bad_to_good / (1.0 - rate))
-        self._u = _Uniforms(rng)
-        # start in the stationary distribution
-        self._bad = self._u.next() < rate
+        self.rng = rng
 
-    def lost(self) -> bool:
-        if self._bad:
-            self._bad = self._u.next() >= self.p_bad_to_good
-        else:
-            self._bad = self._u.next() < self.p_good_to_bad
-        return self._bad
+    def channel_kwargs(self) -> dict[str, Any]:
+        from ..rules import LOSS_KINDS
+
+        return {
+            "loss_kind": LOSS_KINDS["gilbert"],
+            "rate": self.rate,
+            "mean_burst": self.mean_burst,
+            "rng": self.rng,
+        }

@@ -32,6 +32,7 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -296,10 +297,9 @@ _BLOCK = 4096
 
 
 class NetemDelay(DelayFunction):
-    """A channel's netem delay: one draw per packet, in send order, in blocks of 4096.
-
-    ``at(t)`` ignores ``t``: netem's delay depends on the packet sequence, not on time.
-    """
+    """A channel's netem delay: one draw per delivered packet, in send order, in blocks of
+    4096 (the channel rule takes them one by one; ``at(t)`` ignores ``t``: netem's delay
+    depends on the packet sequence, not on time)."""
 
     def __init__(self, spec: NetemDelaySpec, rng: np.random.Generator) -> None:
         self.spec = spec
@@ -309,20 +309,17 @@ class NetemDelay(DelayFunction):
         )
         if spec.distribution == "table" and self._table is None:
             raise NetemError("distribution table needs a file")
-        self._buf: list[float] = []
-        self._i = 0
         self._last: float | None = None
 
-    def at(self, t: float) -> float:
-        if self._i >= len(self._buf):
-            block, self._last = sample_delays(
-                self.spec, self._rng, _BLOCK, table=self._table, last_u=self._last
-            )
-            self._buf = block.tolist()
-            self._i = 0
-        d = self._buf[self._i]
-        self._i += 1
+    def block(self) -> FloatArray:
+        """The next 4096 packets' delays [s]."""
+        d, self._last = sample_delays(self.spec, self._rng, _BLOCK, table=self._table, last_u=self._last)
         return d
+
+    def channel_kwargs(self) -> dict[str, Any]:
+        from ..rules import DELAY_KINDS
+
+        return {"delay_kind": DELAY_KINDS["drawn"], "delay_source": self.block}
 
     @property
     def mean_s(self) -> float:
@@ -336,15 +333,14 @@ class GEModelLoss(LossModel):
         self.model = model
         self.rate = model.loss_rate
         self._rng = rng
-        self._buf: list[bool] = []
-        self._i = 0
         self._bad = False
 
-    def lost(self) -> bool:
-        if self._i >= len(self._buf):
-            block, self._bad = sample_gemodel(self.model, self._rng, _BLOCK, self._bad)
-            self._buf = block.tolist()
-            self._i = 0
-        v = self._buf[self._i]
-        self._i += 1
-        return v
+    def block(self) -> NDArray[np.bool_]:
+        """The next 4096 packets' losses."""
+        lost, self._bad = sample_gemodel(self.model, self._rng, _BLOCK, self._bad)
+        return lost
+
+    def channel_kwargs(self) -> dict[str, Any]:
+        from ..rules import LOSS_KINDS
+
+        return {"loss_kind": LOSS_KINDS["drawn"], "loss_source": self.block}

@@ -2,98 +2,58 @@
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
-
 import numpy as np
 from numpy.typing import NDArray
 
 from ..config import Config
-from ..model import theta_schedule, zoh_coefficients
-from ..reference import Reference, SineReference
+from ..model import theta_schedule
+from ..reference import Reference, make_reference
+from ..rules import AxisState, axis_coefficients
 from ..seeding import stream
+from .base import Plant
 
-__all__ = ["Plant", "AxisPlant", "AxisTables", "make_plants", "make_reference"]
+__all__ = ["AxisPlant", "AxisTables", "make_axis_plants", "CHUNK_TICKS"]
 
 FloatArray = NDArray[np.float64]
 
-
-class Plant(ABC):
-    """What every runner needs of a plant; ``u`` and states are per axis.
-
-    ``measure(k)`` gives the sensor reading (n_axes, 2) at tick ``k``; ``step(k, u)`` holds
-    ``u`` (n_axes,) over tick ``k``; ``state`` is the true (n_axes, 2) state.
-    """
-
-    n_axes: int = 1
-    time_step: float
-
-    @property
-    @abstractmethod
-    def state(self) -> FloatArray: ...
-
-    @abstractmethod
-    def measure(self, k: int) -> FloatArray: ...
-
-    @abstractmethod
-    def step(self, k: int, u: FloatArray) -> None: ...
-
-    @abstractmethod
-    def theta_at(self, k: int) -> FloatArray: ...
-
-    braking: bool = False
-    """True while the plant's own limits make it brake instead of following the command."""
-    applied: FloatArray
-    """The input it actually held over the last tick (n_axes,): the command, or its brake."""
-
-    def counters(self) -> dict[str, int]:
-        """Counts the plant keeps itself (refused commands and the like), merged into metrics."""
-        return {}
-
-    def connect(self) -> object:
-        """Get ready before tick 0 (a real robot: connect, set its watchdog, check the start).
-
-        Runners call it before their clock starts so that no tick pays for it."""
-        return None
-
-    def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default
-        """Release what the plant holds (a robot connection, a simulator)."""
+CHUNK_TICKS = 4096
+"""Ticks of parameters, noise and step coefficients made at a time."""
 
 
 class AxisTables:
-    """What a run's axis plants share: true parameters, noise samples and ZOH coefficients.
+    """What a run's axis plants share, by tick: true parameters (at the middle of each tick),
+    sensor noise and the exact step's coefficients, made chunk by chunk from the run's seed.
 
-    Parameters
-    ----------
-    theta : ndarray, shape (n_ticks, 3)
-        True parameters, sampled at the middle of each tick.
-    noise : ndarray, shape (n_ticks, 2)
-        Sensor noise per tick [m, m/s].
-    time_step : float  [s]
+    The noise stream is read in order, so the values do not depend on the chunk size; ticks
+    must be asked for in order (both plants of a tick read the same chunk).
     """
 
-    def __init__(self, theta: FloatArray, noise: FloatArray, time_step: float) -> None:
-        self.time_step = float(time_step)
-        self.theta = np.ascontiguousarray(theta, dtype=float)
-        self.noise = np.ascontiguousarray(noise, dtype=float)
-        phi12, phi22, g1, g2 = zoh_coefficients(self.theta[:, 1], self.time_step)
-        # per tick: phi12, phi22, g1, g2, theta1, theta3
-        self.coef = np.ascontiguousarray(
-            np.stack([phi12, phi22, g1, g2, self.theta[:, 0], self.theta[:, 2]], axis=1)
-        )
-        self._coef_rows: list[list[float]] | None = None
-        self._noise_rows: list[list[float]] | None = None
+    def __init__(self, cfg: Config, chunk: int = CHUNK_TICKS) -> None:
+        self.time_step = cfg.sim.time_step_s
+        self.variation = cfg.plant.variation
+        self.noise_std = np.asarray(cfg.plant.noise_std, dtype=float)
+        self._noise_rng = stream(cfg.sim.seed, "noise")
+        self.chunk = max(int(chunk), 1)
+        self.base = 0
+        self.end = 0
+        self.theta = np.zeros((0, 3))
+        self.noise = np.zeros((0, 2))
+        self.coef = np.zeros((0, 6))
 
-    @property
-    def coef_rows(self) -> list[list[float]]:
-        if self._coef_rows is None:
-            self._coef_rows = self.coef.tolist()
-        return self._coef_rows
-
-    @property
-    def noise_rows(self) -> list[list[float]]:
-        if self._noise_rows is None:
-            self._noise_rows = self.noise.tolist()
-        return self._noise_rows
+    def block(self, k0: int, k1: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(noise (n, 2), theta (n, 3), coef (n, 6)) for ticks ``k0 .. k1 - 1``; ``k0`` must be
+        where the previous block ended (or inside the current one)."""
+        if not (self.base <= k0 and k1 <= self.end):
+            if k0 != self.end:
+                raise ValueError(f"axis tables are read in order: asked for tick {k0} after {self.end}")
+            n = max(k1 - k0, self.chunk)
+            t_mid = (np.arange(k0, k0 + n) + 0.5) * self.time_step
+            self.theta = np.ascontiguousarray(theta_schedule(self.variation, t_mid))
+            self.noise = np.ascontiguousarray(self._noise_rng.standard_normal((n, 2)) * self.noise_std)
+            self.coef = np.ascontiguousarray(axis_coefficients(self.theta, self.time_step))
+            self.base, self.end = k0, k0 + n
+        i, j = k0 - self.base, k1 - self.base
+        return self.noise[i:j], self.theta[i:j], self.coef[i:j]
 
 
 class AxisPlant(Plant):
@@ -111,49 +71,32 @@ class AxisPlant(Plant):
     def __init__(self, tables: AxisTables, initial_state: tuple[float, float] = (0.0, 0.0)) -> None:
         self.tables = tables
         self.time_step = tables.time_step
-        self.theta = tables.theta
-        self.noise = tables.noise
-        self._c = tables.coef_rows
-        self._noise = tables.noise_rows
-        self.x1, self.x2 = (float(v) for v in initial_state)
+        self._x = AxisState(*(float(v) for v in initial_state))
         self.applied = np.zeros(1)
 
     @property
     def state(self) -> FloatArray:
-        return np.array([[self.x1, self.x2]])
+        return np.array([[self._x.x1, self._x.x2]])
+
+    def _row(self, k: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+        noise, theta, coef = self.tables.block(k, k + 1)
+        return noise[0], theta[0], coef[0]
 
     def measure(self, k: int) -> FloatArray:
-        n1, n2 = self._noise[k]
-        return np.array([[self.x1 + n1, self.x2 + n2]])
+        n = self._row(k)[0]
+        return np.array([[self._x.x1 + n[0], self._x.x2 + n[1]]])
 
     def step(self, k: int, u: FloatArray) -> None:
-        phi12, phi22, g1, g2, t1, t3 = self._c[k]
-        self.applied = u
-        w = t1 * float(u[0]) + t3
-        x2 = self.x2
-        self.x1 += phi12 * x2 + g1 * w
-        self.x2 = phi22 * x2 + g2 * w
+        self.applied = np.asarray(u, dtype=float)
+        self._x.step(self._row(k)[2], float(self.applied[0]))
 
     def theta_at(self, k: int) -> FloatArray:
-        return self.theta[k][None, :]
+        return self._row(k)[1][None, :]
 
 
-def make_reference(cfg: Config) -> Reference:
-    return SineReference(cfg.reference.amplitude_m, cfg.reference.frequency_hz)
-
-
-def make_plants(cfg: Config, n_ticks: int | None = None) -> tuple[Plant, Plant, Reference]:
+def make_axis_plants(cfg: Config) -> tuple[Plant, Plant, Reference]:
     """The networked plant, its ideal twin (same schedule, same noise samples) and the reference."""
-    n = (cfg.n_ticks if n_ticks is None else n_ticks) + 1
-    dt = cfg.sim.time_step_s
-    if cfg.plant.kind != "axis":
-        from .ur import make_ur_plants
-
-        return make_ur_plants(cfg, n)
-    t_mid = (np.arange(n) + 0.5) * dt
-    theta = theta_schedule(cfg.plant.variation, t_mid)
-    noise = stream(cfg.sim.seed, "noise").standard_normal((n, 2)) * np.asarray(cfg.plant.noise_std)
-    tables = AxisTables(theta, noise, dt)
+    tables = AxisTables(cfg)
     return (
         AxisPlant(tables, cfg.plant.initial_state),
         AxisPlant(tables, cfg.plant.initial_state),

@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..config import Config, ConfigError, load_config
 from ..reference import Reference
-from .axis import Plant
+from .base import Plant
 from .ur5_model import (
     REFUSE_JOINT,
     REFUSE_SPEED,
@@ -479,10 +479,11 @@ class SimulatedUR:
     """
 
     def __init__(self, cfg: Config) -> None:
-        from .ur import URArm, URShared, build_model, make_path_reference, start_configuration
+        from ..reference import make_reference
+        from .ur import URArm, URShared, build_model, start_configuration
 
         dt = cfg.sim.time_step_s
-        reference = make_path_reference(cfg)
+        reference = make_reference(cfg)
         _, q0 = start_configuration(cfg, reference)
         theta = np.tile([1.0, 0.0, 0.0], (2, 1))
         shared = URShared(build_model(cfg.plant.ur, dt), q0, theta, np.zeros((2, 3, 2)), cfg.plant.ur, dt)
@@ -630,9 +631,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.host:
             overrides.append(f"plant.ur.host={args.host}")
         cfg = load_config(args.config, overrides)
-        from .ur import make_path_reference, start_configuration
+        from ..reference import make_reference
+        from .ur import start_configuration
 
-        reference = make_path_reference(cfg)
+        reference = make_reference(cfg)
         start, _ = start_configuration(cfg, reference)
         host = cfg.plant.ur.host
         if host is None:

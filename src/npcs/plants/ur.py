@@ -34,9 +34,9 @@ from numpy.typing import NDArray
 
 from ..config import Config, ConfigError, URConfig
 from ..model import theta_schedule
-from ..reference import CircleReference, LineSineReference, Reference
+from ..reference import Reference, make_reference
 from ..seeding import stream
-from .axis import Plant
+from .base import Plant
 from .ur5_model import (
     REFUSE_JOINT,
     REFUSE_SPEED,
@@ -56,7 +56,6 @@ __all__ = [
     "URShared",
     "URLimits",
     "make_ur_plants",
-    "make_path_reference",
     "build_model",
     "start_configuration",
 ]
@@ -82,15 +81,6 @@ def build_model(ur: URConfig, time_step: float) -> mujoco.MjModel:
         model=ur_model(ur.model),
     )
     return _model_from_xml(xml)
-
-
-def make_path_reference(cfg: Config) -> Reference:
-    """The 3-D reference of ``cfg.reference``: the circle, or the sine along the plane's ``e1``."""
-    rc = cfg.reference
-    if rc.kind == "sine":
-        ref = CircleReference(rc.centre_m, rc.normal, rc.amplitude_m, rc.frequency_hz)
-        return LineSineReference(rc.centre_m, ref.e1, rc.amplitude_m, rc.frequency_hz)
-    return CircleReference(rc.centre_m, rc.normal, rc.amplitude_m, rc.frequency_hz)
 
 
 class URShared:
@@ -429,12 +419,8 @@ def make_ur_plants(cfg: Config, n_ticks: int) -> tuple[Plant, Plant, Reference]:
     n_ticks : int
         Ticks the shared tables must cover.
     """
-    if cfg.plant.kind == "ur5_rtde":
-        from .rtde import make_rtde_plants
-
-        return make_rtde_plants(cfg, n_ticks)
     dt = cfg.sim.time_step_s
-    reference = make_path_reference(cfg)
+    reference = make_reference(cfg)
     _, q0 = start_configuration(cfg, reference)
     t_mid = (np.arange(n_ticks) + 0.5) * dt
     theta = theta_schedule(cfg.plant.variation, t_mid)

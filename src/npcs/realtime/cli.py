@@ -207,7 +207,7 @@ def _print_realtime_summary(metrics: dict[str, Any]) -> None:
 
 
 def _emit(args: argparse.Namespace, result: Any) -> None:
-    from ..sim.store import json_ready, write_run
+    from ..result import json_ready, write_run
 
     if args.out is not None:
         write_run(result, args.out)
@@ -352,7 +352,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
     if not args.supervised:
         summary = node.summary()
         if args.json:
-            from ..sim.store import json_ready
+            from ..result import json_ready
 
             print(json.dumps(json_ready(summary)))
         else:

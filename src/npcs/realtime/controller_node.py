@@ -26,8 +26,8 @@ from ..config import Config
 from ..control.unit import ControlUnit
 from ..network.auth import REJECT_REASONS, PacketGuard
 from ..network.wire import STATE, StatePacket, WireError
-from ..plants import make_plants
-from ..reference import ReferenceTable
+from ..reference import make_reference
+from ..rules import ReferenceWindow
 from .clock import now
 from .process import StopFlag, SupervisorLink
 from .udp import MAX_DATAGRAM
@@ -145,10 +145,10 @@ class ControllerNode:
         self.sock = sock
         self.dt = cfg.sim.time_step_s
         n_ticks = cfg.n_ticks
-        _, _, reference = make_plants(cfg, n_ticks)
+        reference = make_reference(cfg)
         ctl = cfg.controller
-        self.reference = ReferenceTable(reference, self.dt, n_ticks + ctl.horizon + ctl.delay_margin + 2)
-        self.n_axes = self.reference.table.shape[0]
+        self.reference = ReferenceWindow(reference, self.dt, max(4096, 4 * (ctl.horizon + ctl.delay_margin)))
+        self.n_axes = int(self.reference.at_ticks(0, 1).shape[0])
         self.fixed_session = session is not None
         self._last_valid = -np.inf
         self.guard = PacketGuard(
@@ -209,7 +209,7 @@ class ControllerNode:
             return False
         self._last_valid = t_recv
         unit = self.unit
-        n_rtt = len(unit.rtt_samples)
+        n_rtt = unit.n_rtt
         before = (unit.horizon_overruns, unit.old_states, unit.unanswered_states, unit.nonfinite_plans)
         cp = unit.on_state(sp)
         seq = -1.0
@@ -232,7 +232,7 @@ class ControllerNode:
         ):
             if a != b:
                 self.log.add(name, a - b)
-        rtt_sample = float(unit.rtt_samples[-1]) if len(unit.rtt_samples) != n_rtt else -1.0
+        rtt_sample = float(unit.last_rtt_sample) if unit.n_rtt != n_rtt else -1.0
         self.log.append(
             (
                 float(self._session_index),

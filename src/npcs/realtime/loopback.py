@@ -31,7 +31,7 @@ import numpy as np
 from ..cli import UsageError
 from ..config import Config, config_to_toml
 from ..network.auth import KEY_ENV, generate_key, new_session_id
-from ..sim.offline import RunResult
+from ..result import RunResult
 from .clock import now
 from .controller_node import ControllerLog
 from .plant_node import PlantRecord

@@ -32,19 +32,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..config import Config
+from ..control.compensator import DelayCompensator
 from ..control.lqr import axis_lqr_gain
 from ..network.auth import PacketGuard
 from ..network.wire import (
     CONTROL,
-    FLAG_BRAKING,
-    FLAG_CLAMPED,
     ControlPacket,
     StatePacket,
     WireError,
 )
 from ..plants import make_plants
-from ..reference import ReferenceTable
-from ..sim.offline import make_compensator
+from ..rules import PlantSide, ReferenceWindow, ideal_inputs
 from .clock import TickClock, now
 from .process import StopFlag, SupervisorLink
 from .udp import MAX_DATAGRAM, Address
@@ -168,8 +166,8 @@ class PlantNode:
         self.n_axes = self.plant.n_axes
         ctl = cfg.controller
         dt = cfg.sim.time_step_s
-        self.ref = ReferenceTable(reference, dt, self.n_ticks + ctl.horizon + ctl.delay_margin + 2).table
-        self.comp = make_compensator(cfg, self.n_axes, brake_timeout_s=cfg.realtime.watchdog_s)
+        self.ref = ReferenceWindow(reference, dt, max(4096, 4 * (ctl.horizon + ctl.delay_margin)))
+        self.comp = DelayCompensator.from_config(cfg, self.n_axes, brake_timeout_s=cfg.realtime.watchdog_s)
         self.gain = np.asarray(axis_lqr_gain(ctl.q, ctl.r), dtype=float)
         self._inbox: list[tuple[ControlPacket, int, float]] = []
         self._last_sent = -1
@@ -192,7 +190,9 @@ class PlantNode:
         if cfg.plant.kind == "ur5_rtde":
             cfg = cfg.model_copy(update={"plant": cfg.plant.model_copy(update={"kind": "ur5"})})
         plant, ideal, _ = make_plants(cfg, 4)
-        comp = make_compensator(self.cfg, self.n_axes, brake_timeout_s=self.cfg.realtime.watchdog_s)
+        comp = DelayCompensator.from_config(
+            self.cfg, self.n_axes, brake_timeout_s=self.cfg.realtime.watchdog_s
+        )
         u = np.zeros(self.n_axes)
         for k in range(2):
             for p in (plant, ideal):
@@ -274,9 +274,7 @@ class PlantNode:
         rfds: list[Any] = [sock] if link is None else [sock, link]
         in_use = -1
         trips_before_loop = -1
-        y2_prev = np.zeros(na)
-        u_prev = np.zeros(na)
-        flags = 0
+        side = PlantSide(na)
         diverged = False
         ticks_run = 0
         status_every = max(1, round(STATUS_EVERY_S / dt))
@@ -315,11 +313,8 @@ class PlantNode:
                     recent_max = lat
                 # 1. sample and send the state
                 y = plant.measure(k)
-                samples = np.empty((na, 4))
-                samples[:, 0:2] = y
-                samples[:, 2] = y2_prev
-                samples[:, 3] = u_prev
-                data = guard.seal(StatePacket(k, samples, comp.in_use_answer, comp.in_use_arrival, flags))
+                sp = StatePacket(k, side.samples(y), comp.in_use_answer, comp.in_use_arrival, side.flags)
+                data = guard.seal(sp)
                 try:
                     sock.sendto(data, dest)
                     self.counts["state_packets_sent"] += 1
@@ -340,16 +335,14 @@ class PlantNode:
                     self._inbox.clear()
                 # 3. apply
                 u = comp.input_for(k, y[:, 1])
-                flags = (FLAG_BRAKING if comp.braking else 0) | (FLAG_CLAMPED if comp.clamped else 0)
                 x = plant.state
                 xi = ideal.state
-                yi = ideal.measure(k)
-                ui = -((yi[:, 0] - ref[:, k, 0]) * gain[0] + (yi[:, 1] - ref[:, k, 1]) * gain[1])
-                np.clip(ui, -limit, limit, out=ui)
+                ref_k = ref.at_ticks(k, k + 1)[:, 0, :]
+                ui = ideal_inputs(ideal.measure(k), ref_k, gain, limit)
                 xs[k] = x
                 xis[k] = xi
                 ys[k] = y
-                rs[k] = ref[:, k, 0]
+                rs[k] = ref_k[:, 0]
                 us[k] = u
                 uis[k] = ui
                 thetas[k] = plant.theta_at(k)
@@ -359,11 +352,8 @@ class PlantNode:
                 clamped[k] = comp.clamped
                 plant.step(k, u)
                 ideal.step(k, ui)
-                y2_prev = y[:, 1].copy()
                 # a plant with limits may apply its own brake instead of u; it reports what it applied
-                u_prev = getattr(plant, "applied", u)
-                if getattr(plant, "braking", False):
-                    flags |= FLAG_BRAKING
+                side.applied(comp, y, plant.applied, bool(plant.braking))
                 ticks_run = k + 1
                 work[k] = now() - t0
                 if not np.abs(x[:, 0] - xi[:, 0]).max() <= divergence:  # NaN counts as diverged

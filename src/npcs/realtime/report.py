@@ -19,10 +19,10 @@ from numpy.typing import NDArray
 
 from ..config import Config
 from ..control.lqr import axis_lqr_gain
+from ..metrics import AXIS_NAMES, PER_AXIS, metrics_from_trace
 from ..model import NOMINAL_THETA
 from ..network.auth import REJECT_REASONS
-from ..sim.metrics import AXIS_NAMES, PER_AXIS, compute_metrics
-from ..sim.offline import RunResult
+from ..result import RunResult
 from .clock import percentiles
 from .controller_node import LOG_COLUMNS, controller_summary
 from .plant_node import PlantRecord, brake_episodes
@@ -157,10 +157,12 @@ def assemble(
         "nonfinite_plans": csum["nonfinite_plans"],
         **plant.plant_counters,
     }
-    metrics = compute_metrics(
-        cfg,
+    metrics = metrics_from_trace(
         trace,
         n_axes=na,
+        time_step=dt,
+        eval_start_s=cfg.sim.eval_start_s,
+        accel_limit=cfg.plant.accel_limit_mps2,
         ticks_run=n,
         diverged=plant.diverged,
         rtt_samples_ticks=rtt_samples,
@@ -168,6 +170,7 @@ def assemble(
         counts=counts,
         wall_time_s=wall_time_s,
     )
+    more: dict[str, Any] = {}
     if controller is None:  # only the controller's log knows these: unknown, not zero
         for key in (
             "state_packets_delivered",
@@ -179,7 +182,7 @@ def assemble(
             "unanswered_states",
             "nonfinite_plans",
         ):
-            metrics[key] = None
+            more[key] = None
     lat50, lat99, latmax = percentiles(plant.lateness, (50.0, 99.0, 100.0))
     work50, work99, workmax = percentiles(plant.work, (50.0, 99.0, 100.0))
     fwd_mean, fwd_p99 = _mean_p99(fwd_all)
@@ -189,7 +192,7 @@ def assemble(
     first_control_s = float(got[0] * dt) if got.size else None
     rejected_plant = {r: int(plant.rejected.get(r, 0)) for r in REJECT_REASONS}
     rejected_ctrl = dict(csum["packets_rejected"])
-    metrics.update(
+    more.update(
         {
             "mode": "realtime",
             "tick_lateness_p50_s": lat50,
@@ -238,14 +241,14 @@ def assemble(
                 if ex.size:
                     emean = float(ex.mean())
                     e50, e99 = (float(v) for v in np.percentile(ex, [50, 99]))
-            metrics[f"{name}_delay_excess_mean_s"] = emean
-            metrics[f"{name}_delay_excess_p50_s"] = e50
-            metrics[f"{name}_delay_excess_p99_s"] = e99
+            more[f"{name}_delay_excess_mean_s"] = emean
+            more[f"{name}_delay_excess_p50_s"] = e50
+            more[f"{name}_delay_excess_p99_s"] = e99
     if relay is not None:
-        metrics["relay"] = relay
+        more["relay"] = relay
     if extra:
-        metrics.update(extra)
-    return RunResult(cfg, metrics, trace)
+        more.update(extra)
+    return RunResult(cfg, metrics.with_extra(**more), trace)
 
 
 def _trace(
@@ -256,7 +259,7 @@ def _trace(
     fwd: FloatArray,
     fb: FloatArray,
 ) -> dict[str, FloatArray]:
-    """The offline runner's trace columns (see :func:`npcs.sim.metrics.trace_columns`)."""
+    """The offline runner's trace columns (see :func:`npcs.metrics.trace_columns`)."""
     n = plant.ticks_run
     na = plant.n_axes
     per_axis: dict[str, FloatArray] = {

@@ -14,7 +14,7 @@ from ..config import Config
 from ..experiments.claims import Claim, beyond_findings, evaluate_claims, margins_of, realtime_claims
 from ..experiments.stats import FULL_SEEDS, column, group, summarise
 from ..experiments.store import read_table
-from ..sim.store import read_trace
+from ..result import read_trace
 from .figures import FIGURES, draw_all
 from .page import Page
 
@@ -155,7 +155,7 @@ def _method(cfg: Config) -> list[str]:
         "keeps the variation at 0.8 × the base delay; Bernoulli loss when varied.",
         "RSS: mean over t >= 5 s of (x1_ideal - x1)², true positions; the ideal is the same plant, schedule and noise "
         "samples under local control without delay. Unstable: diverged, non-finite, a growing error to the ideal, or a "
-        "limit cycle held by the clamp (npcs.sim.metrics.instability).",
+        "limit cycle held by the clamp (npcs.metrics.instability).",
         "Bandwidth: the controller's outgoing bytes per second, counted from the encoded packets including their "
         "32-byte authentication tag.",
         f"Verdicts: paired comparisons (same seed, so the same noise and network); with at least {FULL_SEEDS} seeds a "

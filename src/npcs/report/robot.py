@@ -47,11 +47,11 @@ def _has_arm_trace(trace: dict[str, FloatArray]) -> bool:
 
 
 def _reference_path(cfg: Config, n: int = 241) -> FloatArray:
-    from ..plants.ur import make_path_reference
+    from ..reference import make_reference
 
     f = cfg.reference.frequency_hz
     t = np.linspace(0.0, 1.0 / f if f > 0 else 1.0, n)
-    return make_path_reference(cfg).at(t)[:, :, 0].T
+    return make_reference(cfg).at(t)[:, :, 0].T
 
 
 def plot_paths_3d(

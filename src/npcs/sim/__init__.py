@@ -1,6 +1,5 @@
-"""The offline discrete-event runner and run metrics."""
+"""The offline discrete-event runner: two engines over the same rules."""
 
-from .metrics import compute_metrics, rss, trace_columns
-from .offline import RunResult, simulate
+from .offline import simulate
 
-__all__ = ["simulate", "RunResult", "compute_metrics", "rss", "trace_columns"]
+__all__ = ["simulate"]

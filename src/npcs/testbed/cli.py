@@ -228,7 +228,7 @@ def _print_run(m: dict[str, Any]) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from ..config import load_config
-    from ..sim.store import json_ready, write_run
+    from ..result import json_ready, write_run
     from .run import run_testbed_result
 
     overrides = list(args.overrides)

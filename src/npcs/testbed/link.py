@@ -3,8 +3,8 @@ and the release heap.
 
 The link emulator (:mod:`npcs.testbed.emulator`) timestamps each packet as it reads it, asks
 :meth:`LinkDirection.admit` when it is due at the far side, and keeps it in a
-:class:`ReleaseHeap` until then. Nothing here reads a clock or touches a socket, so the rules
-are tested directly, and they are the offline :class:`npcs.network.channel.Channel`'s rules:
+:class:`ReleaseHeap` until then. Nothing here reads a clock or touches a socket; the rules are
+the offline channel's own (:class:`npcs.rules.ChannelCore`, compiled once):
 
 * a lost packet takes no room in the queue;
 * the link sends one packet at a time at ``rate_bps``; the queue holds the bytes not yet sent
@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
+from ..network.channel import Channel
 from ..network.delay import DelayFunction
 from ..network.loss import LossModel, NoLoss
 
@@ -74,7 +75,8 @@ class Admission:
 
 
 class LinkDirection:
-    """One direction of the bottleneck.
+    """One direction of the bottleneck: the channel rule (:class:`npcs.rules.ChannelCore`)
+    with a link rate, a drop-tail queue, the delay's origin and, optionally, kept order.
 
     Parameters
     ----------
@@ -112,11 +114,31 @@ class LinkDirection:
         self.loss = loss if loss is not None else NoLoss()
         self.origin_s = float(origin_s)
         self.keep_order = keep_order
-        self.busy_until = -math.inf
-        self.last_due = -math.inf
-        self.admitted = 0
-        self.lost = 0
-        self.queue_drops = 0
+        self.channel = Channel(
+            delay,
+            self.loss,
+            rate_bps=self.rate_bps,
+            queue_bytes=self.queue_bytes,
+            keep_order=keep_order,
+            origin=origin_s,
+        )
+
+    @property
+    def busy_until(self) -> float:
+        return float(self.channel.busy_until)
+
+    @property
+    def lost(self) -> int:
+        return int(self.channel.lost)
+
+    @property
+    def queue_drops(self) -> int:
+        return int(self.channel.queue_drops)
+
+    @property
+    def admitted(self) -> int:
+        ch = self.channel
+        return int(ch.sent - ch.lost - ch.queue_drops)
 
     def backlog_bytes(self, t: float) -> float:
         """Bytes queued at time ``t`` [s]."""
@@ -127,25 +149,11 @@ class LinkDirection:
 
         ``lossy=False`` exempts it from the loss model (but not from the queue).
         """
-        if lossy and self.loss.lost():
-            self.lost += 1
+        ch = self.channel
+        due = ch.transmit(t, float(n_bytes), lossy)
+        if due is None:
             return None
-        busy = self.busy_until
-        start = busy if busy > t else t
-        if (start - t) * self.rate_bps / 8.0 + n_bytes > self.queue_bytes:
-            self.queue_drops += 1
-            return None
-        ser = n_bytes * 8.0 / self.rate_bps
-        depart = start + ser
-        self.busy_until = depart
-        d = self.delay.at(t - self.origin_s)
-        due = depart + d
-        if self.keep_order:
-            if due < self.last_due:
-                due = self.last_due
-            self.last_due = due
-        self.admitted += 1
-        return Admission(due, start - t, ser, d)
+        return Admission(due, ch.wait_s, ch.ser_s, ch.delay_s)
 
 
 class ReleaseHeap(Generic[T]):

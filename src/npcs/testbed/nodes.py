@@ -26,7 +26,7 @@ import numpy as np
 from ..config import Config, config_to_toml
 from ..network.auth import KEY_ENV, generate_key, new_session_id
 from ..realtime.process import wait_or_kill
-from ..sim.offline import RunResult
+from ..result import RunResult
 from .procs import ProcRecord, start_time
 from .topology import Testbed, host_addr
 

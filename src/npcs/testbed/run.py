@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ChannelConfig, Config, DelayConfig, NetworkConfig, build_config, config_to_dict
-from ..sim.offline import RunResult
+from ..result import RunResult
 from .cross import CrossTraffic
 from .emulator import DIRECTIONS
 from .linux import check_available
@@ -208,15 +208,17 @@ def run_testbed_result(
         cross.wait(timeout_s=2.0)
         cross.stop()
         result = nodes.result(wall_time_s=wall, extra={"testbed_name": tb.name})
-        result.metrics.update(testbed_metrics(cfg, emu, probes, cross))
+        result.metrics = result.metrics.with_extra(**testbed_metrics(cfg, emu, probes, cross))
         if compare_offline:
             from ..sim.offline import simulate
 
             off = simulate(offline_equivalent(cfg)).metrics
             rss, off_rss = result.metrics.get("rss"), off.get("rss")
-            result.metrics["offline_rss"] = off_rss
-            result.metrics["rss_ratio"] = rss / off_rss if rss is not None and off_rss else None
-            result.metrics["offline_diverged"] = off.get("diverged")
+            result.metrics = result.metrics.with_extra(
+                offline_rss=off_rss,
+                rss_ratio=rss / off_rss if rss is not None and off_rss else None,
+                offline_diverged=off.get("diverged"),
+            )
         return result
     finally:
         try:
@@ -289,7 +291,7 @@ def run_testbed(
     OSError
         A process that could not be started (e.g. D-ITG or iperf3 missing), or a node failure.
     """
-    from ..sim.store import json_ready, write_run
+    from ..result import json_ready, write_run
 
     result = run_testbed_result(
         cfg,

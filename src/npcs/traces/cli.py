@@ -39,7 +39,7 @@ def register(sub: Any) -> None:
 
 
 def _print(stats: Any, source: str, as_json: bool) -> None:
-    from ..sim.store import json_ready
+    from ..result import json_ready
     from .stats import format_stats
 
     if as_json:

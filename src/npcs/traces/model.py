@@ -72,7 +72,7 @@ class Trace:
 
 def write_trace(trace: Trace, path: str | Path) -> Path:
     """Write ``send_time_s,delay_s,lost`` (lost rows with an empty delay), atomically."""
-    from ..sim.store import atomic_write_text
+    from ..result import atomic_write_text
 
     lines = ["send_time_s,delay_s,lost"]
     for t, d, lo in zip(trace.send_time_s, trace.delay_s, trace.lost, strict=True):

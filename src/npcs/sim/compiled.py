@@ -1,0 +1,92 @@
+"""The compiled engine: the offline run of the axis plant in the compiled loop, chunk by chunk.
+
+It drives the same rules as the object engine (:mod:`npcs.sim.objects`), in the same order,
+inside :class:`npcs.rules.AxisEngine`; the tests hold the two to the same trace, bit for bit.
+Chunks of :data:`~npcs.sim.parts.CHUNK_TICKS` ticks bound the memory a run needs: parameters,
+noise and trace rows exist only for the chunk being run (the trace is kept, streamed to a file
+or dropped, as asked).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ..config import Config
+from ..network.wire import control_packet_size, state_packet_size
+from ..plants.axis import AxisTables
+from ..reference import make_reference
+from ..result import RunResult
+from ..rules import AxisEngine
+from .parts import CHUNK_TICKS, TraceRequest, build_parts, finish_metrics
+
+__all__ = ["simulate_compiled", "compiled_supported"]
+
+
+def compiled_supported(cfg: Config) -> bool:
+    """The compiled engine covers the axis plant; other plants use the object engine."""
+    return cfg.plant.kind == "axis"
+
+
+def _ring_ticks(cfg: Config) -> int:
+    """Ticks a state packet may spend in flight before its slot is reused (its delay bound)."""
+    worst = 0.0
+    for ch in (cfg.network.forward, cfg.network.feedback):
+        d = ch.delay
+        if d.kind in ("constant", "sines"):
+            worst = max(worst, d.base_s + (1.77 * d.variation_s if d.kind == "sines" else 0.0))
+        else:
+            worst = max(worst, 600.0)  # traces and drawn delays: ten minutes
+    return max(65536, 4 * math.ceil(worst / cfg.sim.time_step_s))
+
+
+def simulate_compiled(
+    cfg: Config, *, trace: TraceRequest | None = None, progress: Callable[[int, int], None] | None = None
+) -> RunResult:
+    """Run ``cfg`` (the axis plant) on the compiled engine."""
+    if not compiled_supported(cfg):
+        raise ValueError(f"the compiled engine does not cover plant.kind = {cfg.plant.kind!r}")
+    wall0 = time.perf_counter()
+    n = cfg.n_ticks
+    parts = build_parts(cfg, make_reference(cfg), 1, trace or TraceRequest())
+    tables = AxisTables(cfg, CHUNK_TICKS)
+    engine = AxisEngine(
+        parts.unit,
+        parts.comp,
+        parts.forward,
+        parts.feedback,
+        parts.metrics,
+        parts.reference,
+        time_step=cfg.sim.time_step_s,
+        accel_limit=cfg.plant.accel_limit_mps2,
+        divergence=cfg.sim.divergence_m,
+        ideal_gain=np.asarray(parts.unit.gain),
+        state_size=state_packet_size(1),
+        control_size=control_packet_size(1, cfg.controller.delay_margin),
+        initial_state=cfg.plant.initial_state,
+        ring_ticks=_ring_ticks(cfg),
+    )
+    rows = np.empty((CHUNK_TICKS, parts.metrics.ncols))
+    for k0 in range(0, n, CHUNK_TICKS):
+        k1 = min(n, k0 + CHUNK_TICKS)
+        noise, theta, coef = tables.block(k0, k1)
+        ran = engine.run_chunk(k0, k1, noise, coef, theta, rows)
+        parts.sink.add(rows[:ran])
+        if progress is not None:
+            progress(k0 + ran, n)
+        if engine.diverged:
+            break
+    parts.sink.close()
+    metrics = finish_metrics(
+        parts,
+        ticks_run=engine.ticks_run,
+        diverged=engine.diverged,
+        state_delivered=engine.state_delivered,
+        control_delivered=engine.control_delivered,
+        control_bytes=engine.control_bytes,
+        wall_time_s=time.perf_counter() - wall0,
+    )
+    return RunResult(cfg, metrics, parts.sink.trace())
