@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from npcs.config import load_config
-from npcs.network.auth import REJECT_REASONS, PacketGuard
+from npcs.network.auth import REJECT_REASONS, ControllerGuard, PlantGuard, connect
 from npcs.network.wire import (
     CONTROL,
     HEADER_SIZE,
@@ -52,13 +52,29 @@ def plant_node():
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     node = PlantNode(cfg, sock=sock, controller=("127.0.0.1", 9), key=KEY, session=SESSION)
+    ctrl = ControllerGuard(KEY)
+    connect(node.guard, ctrl)  # the plant now takes control packets of ctrl's epoch
+    _EPOCH["key"] = ctrl.epoch
     node._last_sent = 10**6  # every answer tick is "already sent": only the wire checks refuse
     yield node
     sock.close()
 
 
+_EPOCH: dict[str, int] = {}
+
+
 def _signed_control(seq: int, values: np.ndarray, answer: int = 5, start: int = 7) -> bytes:
-    return sign(KEY, encode(ControlPacket(answer, start, values), session=SESSION, seq=seq))
+    packet = ControlPacket(answer, start, values)
+    return sign(KEY, encode(packet, session=SESSION, seq=seq, epoch=_EPOCH["key"]))
+
+
+def _insecure_plant() -> tuple[PlantGuard, int]:
+    guard = PlantGuard(None, session=SESSION)
+    ctrl = ControllerGuard(None)
+    connect(guard, ctrl)
+    guard.rejected = dict.fromkeys(guard.rejected, 0)
+    guard.accepted = 0
+    return guard, ctrl.epoch
 
 
 def _assert_nothing_applied(node: PlantNode, before_accepted: int) -> None:
@@ -84,7 +100,7 @@ def test_random_bytes_are_refused_with_wire_error_only(plant_node, data):
 @FUZZ
 @given(data=st.binary(min_size=0, max_size=600))
 def test_random_bytes_insecure_decoder_raises_only_wire_error(data):
-    guard = PacketGuard(None, accept_type=CONTROL, session=SESSION)
+    guard, _ = _insecure_plant()
     try:
         _, pkt = guard.open(data)
     except WireError as err:
@@ -147,7 +163,7 @@ def test_a_hundred_thousand_mutations_all_refused(plant_node):
     """A plain, seeded sweep beyond what hypothesis runs: bit flips, truncations, splices."""
     rng = np.random.default_rng(2024)
     good = [_signed_control(s, rng.standard_normal((1, 16))) for s in range(1, 65)]
-    state = sign(KEY, encode(StatePacket(3, rng.standard_normal((1, 4))), session=SESSION, seq=9))
+    state = sign(KEY, encode(StatePacket(3, rng.standard_normal((1, 4))), session=SESSION, seq=9, version=2))
     guard = plant_node.guard
     before = guard.accepted
     total = guard.rejected_total
@@ -183,7 +199,7 @@ mostly = st.integers(0, 9)  # 0 = corrupt this field, else keep it valid
 
 @STRUCTURED
 @given(
-    kind=st.sampled_from([CONTROL, CONTROL, CONTROL, STATE, 0, 3]),
+    kind=st.sampled_from([CONTROL, CONTROL, CONTROL, STATE, 0, 3, 4]),
     bad=st.tuples(mostly, mostly, mostly, mostly, mostly),
     n=st.integers(1, 3),
     count=st.integers(1, 24),
@@ -216,13 +232,21 @@ def test_structured_packets_insecure(kind, bad, n, count, ticks, huge, seed, sca
         values[rng.integers(n_values)] = poison
     body += values.astype(">f8").tobytes()
     plen = len(body) + (8 if bad_length else 0)
+    guard, epoch = _insecure_plant()
     data = (
         struct.pack(
-            "!2sBBHHQQ", b"NP", 2 if bad_version else 1, kind, 0, plen, 1 if bad_session else SESSION, seq
+            "!2sBBHHQQQ",
+            b"NP",
+            1 if bad_version else 2,
+            kind,
+            0,
+            plen,
+            1 if bad_session else SESSION,
+            epoch,
+            seq,
         )
         + body
     )
-    guard = PacketGuard(None, accept_type=CONTROL, session=SESSION)
     comp_limit = 5.0
     from npcs.control.compensator import DelayCompensator
 

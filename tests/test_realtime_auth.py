@@ -15,8 +15,11 @@ from hypothesis import strategies as st
 from npcs.network.auth import (
     MIN_KEY_BYTES,
     AuthError,
-    PacketGuard,
+    ControllerGuard,
+    Handshake,
+    PlantGuard,
     ReplayWindow,
+    connect,
     generate_key,
     load_key,
     new_session_id,
@@ -24,7 +27,7 @@ from npcs.network.auth import (
     read_key_file,
     write_key_file,
 )
-from npcs.network.wire import CONTROL, STATE, ControlPacket, StatePacket, WireError
+from npcs.network.wire import ControlPacket, StatePacket, WireError, encode
 from npcs.realtime.clock import TickClock
 
 KEY = bytes(range(32))
@@ -62,73 +65,182 @@ def test_replay_window_accepts_reordering_inside_the_window():
     assert w.accept(6) == "replay"
 
 
-# ---------------------------------------------------------------------- guard
+# ---------------------------------------------------------------------- guards
 
 
-def _pair(session: int = 77) -> tuple[PacketGuard, PacketGuard]:
-    plant = PacketGuard(KEY, accept_type=CONTROL, session=session)
-    ctrl = PacketGuard(KEY, accept_type=STATE, session=session)
+def _pair(
+    session: int = 77, *, cipher: str = "hmac", key: bytes | None = KEY
+) -> tuple[PlantGuard, ControllerGuard]:
+    plant = PlantGuard(key, session=session, cipher=cipher)
+    ctrl = ControllerGuard(key, cipher=cipher)
+    connect(plant, ctrl)
     return plant, ctrl
 
 
-def _control(answer: int = 3) -> ControlPacket:
+def _control(answer: int = 1) -> ControlPacket:
     return ControlPacket(answer, answer + 2, np.full((1, 4), 0.5))
 
 
-def test_guard_round_trip_and_each_refusal_counted():
-    plant, ctrl = _pair()
-    d1 = ctrl.seal(_control(3))
-    d2 = ctrl.seal(_control(4))
+def _state(tick: int) -> StatePacket:
+    return StatePacket(tick, np.full((1, 4), 0.25))
+
+
+@pytest.mark.parametrize("cipher", ["hmac", "aead"])
+def test_guard_round_trip_and_each_refusal_counted(cipher):
+    plant, ctrl = _pair(cipher=cipher)
+    d1 = ctrl.seal(_control(0))
+    d2 = ctrl.seal(_control(1))
     header, pkt = plant.open(d2)
-    assert header.seq == 2 and isinstance(pkt, ControlPacket) and pkt.answer_tick == 4
-    assert plant.open(d1)[0].seq == 1  # reordered, inside the window
+    assert isinstance(pkt, ControlPacket) and pkt.answer_tick == 1
+    assert plant.open(d1)[0].seq == header.seq - 1  # reordered, inside the window
+    other_epoch = ControllerGuard(KEY, cipher=cipher)
+    connect(PlantGuard(KEY, session=77, cipher=cipher), other_epoch)  # same session, another epoch
     cases = {
         "replay": d2,
         "auth": d2[:-1] + bytes([d2[-1] ^ 1]),
         "short": d2[:20],
-        "direction": plant.seal(StatePacket(1, np.zeros((1, 4)))),  # own packet reflected
-        "session": PacketGuard(KEY, accept_type=STATE, session=78).seal(_control()),
+        "direction": plant.seal(_state(2)),  # own packet reflected
+        "session": _pair(78, cipher=cipher)[1].seal(_control()),
+        "epoch": other_epoch.seal(_control()),
+        "version": _pair(cipher="aead" if cipher == "hmac" else "hmac")[1].seal(_control()),
     }
+    before = plant.accepted
     for reason, data in cases.items():
         with pytest.raises(WireError) as err:
             plant.open(data)
-        assert err.value.reason == reason
-        assert plant.rejected[reason] == 1
-    assert plant.accepted == 2 and plant.rejected_total == len(cases)
+        assert err.value.reason in (reason, "length") if reason == "version" else err.value.reason == reason
+    assert plant.accepted == before and plant.rejected_total == len(cases)
 
 
 def test_wrong_key_is_an_auth_failure():
-    plant, _ = _pair()
-    other = PacketGuard(generate_key(), accept_type=STATE, session=77)
+    plant, ctrl = _pair()
+    forged = PlantGuard(generate_key(), session=77)
+    forged.echo = plant.echo  # header copied from the real link, tag from another key
     with pytest.raises(WireError, match="auth"):
-        plant.open(other.seal(_control()))
+        ctrl.open(forged.seal(_state(9)))
 
 
 def test_insecure_link_sends_no_tag_and_refuses_tagged_datagrams():
-    plant = PacketGuard(None, accept_type=CONTROL, session=5)
-    ctrl = PacketGuard(None, accept_type=STATE, session=5)
+    plant, ctrl = _pair(5, key=None)
     data = ctrl.seal(_control())
-    assert len(data) == len(PacketGuard(KEY, accept_type=STATE, session=5).seal(_control())) - 32
+    assert len(data) == len(_pair(5)[1].seal(_control())) - 32
     plant.open(data)
-    tagged = PacketGuard(KEY, accept_type=STATE, session=5).seal(_control())
     with pytest.raises(WireError, match="length"):
-        plant.open(tagged)
+        plant.open(_pair(5)[1].seal(_control(2)))
 
 
-def test_adoption_policy_decides_and_resets_the_window():
-    fresh = PacketGuard(KEY, accept_type=CONTROL, session=None)  # default: adopt the first
-    fresh.open(PacketGuard(KEY, accept_type=STATE, session=1).seal(_control()))
-    assert fresh.session == 1
-    with pytest.raises(WireError, match="session"):  # and only the first
-        fresh.open(PacketGuard(KEY, accept_type=STATE, session=2).seal(_control()))
-    allow = {"ok": False}
-    ctrl2 = PacketGuard(KEY, accept_type=CONTROL, session=1, adopt=lambda s: allow["ok"])
-    b = PacketGuard(KEY, accept_type=STATE, session=2)
+def test_aead_hides_the_payload_is_16_bytes_shorter_and_keeps_the_rules():
+    plant, ctrl = _pair(cipher="aead")
+    samples = np.array([[0.123456789, -4.5, 2.25, 1.0 / 3.0]])
+    clear = encode(StatePacket(7, samples), session=77, seq=1)
+    sealed = plant.seal(StatePacket(7, samples))
+    assert len(sealed) == len(clear) + 16 and len(_pair()[0].seal(StatePacket(7, samples))) == len(clear) + 32
+    for v in samples.ravel():  # no value is on the wire in clear
+        assert np.float64(v).astype(">f8").tobytes() not in sealed
+    header, back = ctrl.open(sealed)
+    assert np.array_equal(back.samples, samples) and header.version == 3
+    with pytest.raises(WireError, match="replay"):
+        ctrl.open(sealed)
+    tampered = bytearray(sealed)
+    tampered[40] ^= 1  # one ciphertext bit
+    with pytest.raises(WireError, match="auth"):
+        ctrl.open(bytes(tampered))
+    tampered = bytearray(plant.seal(StatePacket(8, samples)))
+    tampered[5] ^= 1  # one header bit: the header is authenticated too
+    with pytest.raises(WireError, match="auth"):
+        ctrl.open(bytes(tampered))
+
+
+def test_restarted_controller_closes_the_loop_in_one_handshake():
+    """Issue 13.1: a new controller counts from 1 again. Under its fresh epoch the plant takes
+    its packets at once; the old controller's packets are refused from then on."""
+    plant, old = _pair()
+    for k in range(2, 1500):  # a long run: the old controller's numbers are far above 1
+        plant.open(old.seal(_control(k)))
+        plant.seal(_state(k))
+    late = old.seal(_control(1499))
+    new = ControllerGuard(KEY)
+    with pytest.raises(Handshake) as hs:
+        new.open(plant.seal(_state(1500)))
+    plant.open(new.hello(hs.value.session, hs.value.tick))  # the plant now echoes the new epoch
+    new.open(plant.seal(_state(1501)))
+    assert new.adopted and new.session == 77
+    first = new.seal(_control(1501))
+    assert plant.open(first)[0].seq == 2  # after its hello: a number the old controller used long ago
+    with pytest.raises(WireError, match="epoch"):
+        plant.open(late)
+
+
+def test_recorded_traffic_never_opens_a_session():
+    """Issue 13.2: state packets and hellos recorded in an earlier session, replayed to a
+    controller that is free to take up a session, only ever get a hello; the real plant
+    completes the handshake, and a replay a second later cannot take its place."""
+    old_plant, old_ctrl = _pair(1111)
+    recorded = [old_plant.seal(_state(k)) for k in range(2, 40)]
+    recorded_hello = old_ctrl.hello(1111, 39)
+    ctrl = ControllerGuard(KEY, idle_s=1.0)
+    for i, data in enumerate(recorded):
+        with pytest.raises(Handshake):
+            ctrl.open(data, t=0.001 * i)
+    assert ctrl.session is None and ctrl.accepted == 0
+    plant = PlantGuard(KEY, session=2222)
+    with pytest.raises(Handshake) as hs:
+        ctrl.open(plant.seal(_state(0)), t=0.1)
+    hello = ctrl.hello(hs.value.session, hs.value.tick, t=0.1)
+    plant.open(hello)
     with pytest.raises(WireError, match="session"):
-        ctrl2.open(b.seal(_control()))
-    allow["ok"] = True
-    ctrl2.open(PacketGuard(KEY, accept_type=STATE, session=2).seal(_control()))
-    assert ctrl2.session == 2 and ctrl2.window.highest == 1 and ctrl2.sessions_adopted == 1
+        plant.open(recorded_hello)  # another session's hello
+    ctrl.open(plant.seal(_state(1)), t=0.11)
+    assert ctrl.session == 2222 and ctrl.adopted
+    for i, data in enumerate(recorded):  # a replay each second: never idle, never displaced
+        ctrl.open(plant.seal(_state(2 + i)), t=0.2 + i)
+        with pytest.raises(WireError, match="session"):
+            ctrl.open(data, t=0.7 + i)
+    assert ctrl.session == 2222 and ctrl.sessions_adopted == 1
+
+
+def test_a_replayed_hello_cannot_move_the_plant_back():
+    plant, first = _pair()
+    old_hello = first.hello(77, 1)
+    second = ControllerGuard(KEY)
+    for k in range(2, 10):
+        plant.seal(_state(k))
+    with pytest.raises(Handshake) as hs:
+        second.open(plant.seal(_state(10)))
+    plant.open(second.hello(hs.value.session, hs.value.tick))
+    echo = plant.echo
+    with pytest.raises(WireError, match="too_old"):
+        plant.open(old_hello)
+    assert plant.echo == echo
+    with pytest.raises(WireError, match="future"):  # answers a state not sent yet
+        plant.open(ControllerGuard(KEY).hello(77, 10**6))
+
+
+def test_a_refused_packet_does_not_move_the_window():
+    """Issue 13.4: a packet refused by the node's own check (wrong axes) with sequence number
+    2^64-2 used to move the window, refusing every later honest packet as too_old."""
+    plant, ctrl = _pair()
+    huge = ControllerGuard(KEY)
+    huge.session, huge.epoch, huge.next_seq = ctrl.session, ctrl.epoch, 2**64 - 2
+    bad = huge.seal(ControlPacket(1, 1, np.zeros((2, 4))))  # two axes at a one-axis plant
+    with pytest.raises(WireError, match="axes"):
+        plant.open(bad, check=lambda h, p: "axes" if p.values.shape[0] != 1 else None)
+    assert plant.window.highest < 2**63
+    plant.open(ctrl.seal(_control(1)))  # the loop goes on
+
+
+def test_sequence_numbers_cannot_jump_further_than_a_sender_counts():
+    """A keyed peer's single valid packet numbered 2^64-2 would push every honest number out
+    of the window; with arrival times, a jump beyond window + rate * elapsed is refused."""
+    plant = PlantGuard(KEY, session=77, window=64, max_rate_hz=250.0)
+    ctrl = ControllerGuard(KEY, window=64)
+    connect(plant, ctrl)
+    plant.open(ctrl.seal(_control(1)), t=10.0)
+    ctrl.next_seq = 2**64 - 2
+    with pytest.raises(WireError, match="too_new"):
+        plant.open(ctrl.seal(_control(1)), t=10.01)
+    ctrl.next_seq = plant.window.highest + 64 + 240  # a second later, this far ahead is possible
+    plant.open(ctrl.seal(_control(1)), t=11.0)
 
 
 def test_session_ids_are_random_and_nonzero():
@@ -143,13 +255,40 @@ def test_key_file_round_trip_mode_0600_and_no_overwrite(tmp_path):
     key = generate_key()
     p = write_key_file(tmp_path / "k", key)
     assert stat.S_IMODE(p.stat().st_mode) == 0o600
-    assert read_key_file(p) == (key, False)
+    assert read_key_file(p) == (key, None)
     with pytest.raises(AuthError, match="exists"):
         write_key_file(p, generate_key())
     write_key_file(p, k2 := generate_key(), force=True)
     assert read_key_file(p)[0] == k2
-    os.chmod(p, 0o644)
-    assert read_key_file(p)[1] is True
+
+
+@pytest.mark.parametrize(
+    ("mode", "words"),
+    [
+        (0o644, "readable by everyone"),
+        (0o640, "readable by its group"),
+        (0o620, "writable by its group"),
+        (0o602, "writable by everyone"),
+        (0o666, "readable by everyone and writable by everyone"),
+    ],
+)
+def test_an_exposed_key_file_is_refused_naming_what_others_may_do(tmp_path, mode, words):
+    """Issue 13.14: it used to warn only, and called 0620 "readable by others"."""
+    p = write_key_file(tmp_path / "k", key := generate_key())
+    os.chmod(p, mode)
+    with pytest.raises(AuthError) as err:
+        read_key_file(p)
+    msg = str(err.value)
+    assert f"mode {mode:04o} makes the key {words};" in msg and "--allow-insecure-key-file" in msg
+    assert "\n" not in msg
+    assert read_key_file(p, allow_insecure=True) == (key, words)
+
+
+def test_a_directory_is_not_a_key_file(tmp_path):
+    with pytest.raises(AuthError, match="is a directory, not a key file"):
+        read_key_file(tmp_path)
+    with pytest.raises(AuthError, match="not found"):
+        read_key_file(tmp_path / "missing")
 
 
 @pytest.mark.parametrize(
@@ -262,3 +401,28 @@ def test_bad_input_from_the_real_command_line():
     r = _npcs("plant", "--listen", "127.0.0.1:0", "--controller", "127.0.0.1:9")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no key" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_key_file_modes_and_insecure_from_the_command_line(tmp_path, capsys, monkeypatch):
+    """Refused unless allowed (then a warning names the exposure); a directory is named as
+    such; $NPCS_KEY under --insecure is reported as ignored, not silently dropped."""
+    from npcs.cli import main
+
+    monkeypatch.delenv("NPCS_KEY", raising=False)
+    p = write_key_file(tmp_path / "k", generate_key())
+    os.chmod(p, 0o620)
+    base = ["controller", "--listen", "nohostport"]  # fails after the key: shows it passed
+    assert main([*base, "--key-file", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "writable by its group" in err and "--allow-insecure-key-file" in err
+    assert main([*base, "--key-file", str(p), "--allow-insecure-key-file"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert "warning" in err[0] and "writable by its group" in err[0] and "expected HOST:PORT" in err[1]
+    assert main([*base, "--key-file", str(tmp_path)]) == 2
+    assert "is a directory, not a key file" in capsys.readouterr().err
+    monkeypatch.setenv("NPCS_KEY", generate_key().hex())
+    assert main([*base, "--insecure"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert "$NPCS_KEY is set but ignored under --insecure" in err[0] and "expected HOST:PORT" in err[1]
+    assert main([*base, "--insecure", "--cipher", "aead"]) == 2
+    assert "cannot run --insecure" in capsys.readouterr().err

@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 
 from npcs.config import load_config
-from npcs.network.auth import PacketGuard, generate_key
+from npcs.network.auth import ControllerGuard, PlantGuard, generate_key
 from npcs.network.channel import make_delay
-from npcs.network.wire import CONTROL, STATE, ControlPacket, StatePacket
+from npcs.network.wire import CONTROL, ControlPacket, StatePacket, peek
 from npcs.realtime import REALTIME_KEYS, LoopbackRun
 from npcs.seeding import stream
 from npcs.sim.offline import simulate
@@ -102,7 +102,9 @@ def test_forged_replayed_and_cross_session_packets_are_refused_during_a_run():
     captured: dict[str, list[bytes]] = {"forward": [], "feedback": []}
 
     def tap(direction: str, data: bytes, _t: float) -> None:
-        if len(captured[direction]) < 50:
+        h = peek(data, tag=32)
+        # once the handshake is done: control packets, and state packets echoing the epoch
+        if len(captured[direction]) < 50 and (h.type == CONTROL if direction == "forward" else h.epoch != 0):
             captured[direction].append(data)
 
     sent = {"forged_c": 0, "forged_s": 0, "replay_c": 0, "replay_s": 0, "cross_c": 0, "cross_s": 0}
@@ -111,9 +113,12 @@ def test_forged_replayed_and_cross_session_packets_are_refused_during_a_run():
     def attack(run: LoopbackRun) -> None:
         rng = np.random.default_rng(7)
         plant, ctrl = run.plant_address, run.controller_address
-        wrong = PacketGuard(generate_key(), accept_type=STATE, session=run.session)
-        foreign_c = PacketGuard(key, accept_type=STATE, session=run.session ^ 0xFFFF)
-        foreign_s = PacketGuard(key, accept_type=CONTROL, session=run.session ^ 0xFFFF)
+        epoch = peek(captured["forward"][0], tag=32).epoch  # in clear: the header is not secret
+        wrong = ControllerGuard(generate_key())  # the right session and epoch, the wrong key
+        wrong.session, wrong.epoch = run.session, epoch
+        foreign_c = ControllerGuard(key)
+        foreign_c.session, foreign_c.epoch = run.session ^ 0xFFFF, epoch
+        foreign_s = PlantGuard(key, session=run.session ^ 0xFFFF)
         for i in range(40):
             cp = ControlPacket(5 + i, 8 + i, rng.standard_normal((1, 16)) * 50.0)
             attacker.sendto(wrong.seal(cp), plant)  # forged: wrong key
@@ -145,7 +150,9 @@ def test_forged_replayed_and_cross_session_packets_are_refused_during_a_run():
     assert plant_rej["session"] == sent["cross_c"]
     assert plant_rej["replay"] + plant_rej["too_old"] == sent["replay_c"]
     assert sum(plant_rej.values()) == sent["forged_c"] + sent["cross_c"] + sent["replay_c"]
-    assert ctrl_rej["auth"] + ctrl_rej["short"] == sent["forged_s"]
+    # random bytes fail the checks that need no key (cheapest first), or else the tag
+    garbage = ("short", "magic", "version", "length", "type", "auth")
+    assert sum(ctrl_rej[r] for r in garbage) == sent["forged_s"]
     assert ctrl_rej["session"] == sent["cross_s"]
     assert ctrl_rej["replay"] + ctrl_rej["too_old"] == sent["replay_s"]
     assert sum(ctrl_rej.values()) == sent["forged_s"] + sent["cross_s"] + sent["replay_s"]

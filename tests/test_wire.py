@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from npcs.network import wire
 from npcs.network.wire import ControlPacket, StatePacket, WireError, decode, encode, sign, verify
 
-finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+finite = st.floats(-wire.MAX_VALUE, wire.MAX_VALUE, allow_nan=False, allow_infinity=False, width=64)
 
 
 @given(
@@ -29,11 +29,12 @@ def test_state_round_trip(
         n_axes, 4
     )
     pkt = StatePacket(tick, samples, ans, arr, flags)
-    raw = encode(pkt, session=123, seq=9)
+    raw = encode(pkt, session=123, seq=9, epoch=77)
     assert len(raw) + wire.TAG_SIZE == wire.state_packet_size(n_axes)
+    assert len(raw) + wire.AEAD_TAG_SIZE == wire.state_packet_size(n_axes, version=wire.VERSION_AEAD)
     header, back = decode(raw)
     assert isinstance(back, StatePacket)
-    assert (header.session, header.seq, header.flags) == (123, 9, flags)
+    assert (header.session, header.seq, header.flags, header.epoch) == (123, 9, flags, 77)
     assert (back.tick, back.in_use_answer, back.in_use_arrival) == (tick, ans, arr)
     assert np.array_equal(back.samples, samples)
 
@@ -82,12 +83,64 @@ def test_rejects_malformed(mutate, reason: str) -> None:  # type: ignore[no-unty
     assert err.value.reason == reason
 
 
-def test_rejects_non_finite_values() -> None:
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_rejects_non_finite_values(bad: float) -> None:
     values = np.ones((1, 4))
-    values[0, 2] = np.nan
+    values[0, 2] = bad
     with pytest.raises(WireError) as err:
         decode(encode(ControlPacket(1, 1, values)))
     assert err.value.reason == "nonfinite"
+    samples = np.ones((1, 4))
+    samples[0, 1] = bad
+    with pytest.raises(WireError) as err:
+        decode(encode(StatePacket(1, samples)))
+    assert err.value.reason == "nonfinite"
+
+
+@pytest.mark.parametrize("big", [1.0000001e12, 1e300, 1.7976931348623157e308])
+def test_rejects_values_beyond_the_bound(big: float) -> None:
+    """Finite but huge values overflow the controller's numerics (1e308 turned every later
+    control packet NaN): refused as out of range, both directions, either sign."""
+    for sign_ in (1.0, -1.0):
+        samples = np.zeros((1, 4))
+        samples[0, 3] = sign_ * big
+        with pytest.raises(WireError) as err:
+            decode(encode(StatePacket(1, samples)))
+        assert err.value.reason == "range"
+        with pytest.raises(WireError) as err:
+            decode(encode(ControlPacket(1, 1, np.full((1, 2), sign_ * big))))
+        assert err.value.reason == "range"
+    edge = np.full((1, 4), wire.MAX_VALUE)
+    assert np.array_equal(decode(encode(StatePacket(1, edge)))[1].samples, edge)  # type: ignore[union-attr]
+
+
+def test_hello_round_trip_and_checks() -> None:
+    raw = encode(wire.HelloPacket(41), session=5, epoch=9, seq=3)
+    assert len(raw) == wire.HEADER_SIZE + 8
+    header, back = decode(raw)
+    assert back == wire.HelloPacket(41) and (header.type, header.epoch, header.seq) == (wire.HELLO, 9, 3)
+    bad = bytearray(raw)
+    bad[5] = 1  # flags must be zero
+    with pytest.raises(WireError, match="reserved"):
+        decode(bytes(bad))
+    with pytest.raises(WireError, match="length"):
+        decode(raw + b"\0" * 8)
+
+
+def test_peek_checks_the_clear_header_against_the_datagram_size() -> None:
+    raw = sign(b"k" * 32, _valid_control())
+    h = wire.peek(raw, tag=wire.TAG_SIZE)
+    assert (h.type, h.length) == (wire.CONTROL, len(raw) - wire.HEADER_SIZE - wire.TAG_SIZE)
+    for mutate, reason in [
+        (lambda b: b[:20], "short"),
+        (lambda b: b"XX" + b[2:], "magic"),
+        (lambda b: b[:2] + bytes([1]) + b[3:], "version"),  # the retired 24-byte header
+        (lambda b: b[:3] + bytes([9]) + b[4:], "type"),
+        (lambda b: b + b"\0", "length"),
+    ]:
+        with pytest.raises(WireError) as err:
+            wire.peek(mutate(raw), tag=wire.TAG_SIZE)
+        assert err.value.reason == reason
 
 
 def test_rejects_inconsistent_shape() -> None:
@@ -105,7 +158,17 @@ def _check_decoder(data: bytes) -> bool:
     except WireError as err:
         assert err.reason in wire.REASONS
         return False
-    assert encode(pkt, session=header.session, seq=header.seq, flags=header.flags) == data
+    assert (
+        encode(
+            pkt,
+            session=header.session,
+            seq=header.seq,
+            flags=header.flags,
+            epoch=header.epoch,
+            version=header.version,
+        )
+        == data
+    )
     return True
 
 

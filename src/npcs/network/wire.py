@@ -1,4 +1,4 @@
-"""Packets and their bytes: versioned, length-checked, float64, optionally authenticated.
+"""Packets and their bytes: versioned, length-checked, float64, authenticated or encrypted.
 
 Every datagram is ``header | payload | tag``, all integers big-endian (network order):
 
@@ -6,26 +6,30 @@ Every datagram is ``header | payload | tag``, all integers big-endian (network o
 offset size  field
 ====== ===== ==========================================================
 0      2     magic ``b"NP"``
-2      1     version (1)
-3      1     type: 1 state packet, 2 control packet
+2      1     version: 2 (HMAC-SHA256 tag, or none on an insecure link),
+             3 (ChaCha20-Poly1305: payload encrypted, header authenticated)
+3      1     type: 1 state packet, 2 control packet, 3 hello
 4      2     flags (state: bit 0 braking, bit 1 clamped)
 6      2     payload length in bytes
-8      8     session id
-16     8     sequence number
-24     ...   payload
-end    32    HMAC-SHA256 over header and payload (authenticated links only)
+8      8     session id (the plant's, random per plant run)
+16     8     epoch (control, hello: the controller's; state: the one echoed)
+24     8     sequence number
+32     ...   payload (version 3: its ciphertext, same length)
+end    32/16 version 2: HMAC-SHA256 over header and payload; version 3: the AEAD tag
 ====== ===== ==========================================================
 
 State payload: ``tick u64, in_use_answer i64, in_use_arrival i64, n_axes u8, 3 pad bytes``,
 then per axis ``y1, y2, y2_prev, u_prev`` as float64. Control payload: ``answer_tick u64,
 start_tick u64, n_axes u8, pad u8, count u16``, then ``n_axes * count`` float64 values, axis
-by axis. Padding bytes must be zero. :func:`decode` raises only :class:`WireError`, whose
-``reason`` names the check that failed; a datagram it accepts re-encodes to the same bytes.
+by axis. Hello payload: ``answer_tick u64``. Padding bytes must be zero; every float must be
+finite and at most :data:`MAX_VALUE` in magnitude. :func:`decode` raises only
+:class:`WireError`, whose ``reason`` names the check that failed; a datagram it accepts
+re-encodes to the same bytes. The cryptography (tags, encryption, keys) is
+:mod:`npcs.network.auth`'s; this module only frames.
 """
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import struct
 from dataclasses import dataclass, field
@@ -36,22 +40,31 @@ from numpy.typing import NDArray
 __all__ = [
     "MAGIC",
     "VERSION",
+    "VERSION_AEAD",
+    "VERSIONS",
     "STATE",
     "CONTROL",
+    "HELLO",
     "HEADER_SIZE",
     "TAG_SIZE",
+    "AEAD_TAG_SIZE",
     "MAX_AXES",
     "MAX_COUNT",
+    "MAX_TICK",
+    "MAX_VALUE",
     "FLAG_BRAKING",
     "FLAG_CLAMPED",
     "StatePacket",
     "ControlPacket",
+    "HelloPacket",
     "Header",
     "WireError",
     "encode",
     "decode",
+    "peek",
     "sign",
     "verify",
+    "tag_size",
     "control_packet_size",
     "state_packet_size",
 ]
@@ -59,20 +72,33 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 MAGIC = b"NP"
-VERSION = 1
+VERSION = 2
+"""Authenticated with HMAC-SHA256 (or untagged on an ``--insecure`` link)."""
+VERSION_AEAD = 3
+"""Encrypted and authenticated with ChaCha20-Poly1305."""
+VERSIONS = (VERSION, VERSION_AEAD)
 STATE = 1
 CONTROL = 2
+HELLO = 3
+TYPES = (STATE, CONTROL, HELLO)
 FLAG_BRAKING = 1
 FLAG_CLAMPED = 2
 TAG_SIZE = 32
+"""The HMAC-SHA256 tag of version 2 [bytes]."""
+AEAD_TAG_SIZE = 16
+"""The Poly1305 tag of version 3 [bytes]."""
 MAX_AXES = 6
 MAX_COUNT = 4096
 MAX_TICK = 2**62
+MAX_VALUE = 1e12
+"""Largest magnitude of a float on the wire: far beyond any position [m], velocity [m/s] or
+acceleration [m/s^2] of a plant, and small enough that no product of two of them overflows."""
 
-_HEADER = struct.Struct("!2sBBHHQQ")
+_HEADER = struct.Struct("!2sBBHHQQQ")
 _STATE = struct.Struct("!QqqB3s")
 _CONTROL = struct.Struct("!QQBBH")
-HEADER_SIZE = _HEADER.size  # 24
+_HELLO = struct.Struct("!Q")
+HEADER_SIZE = _HEADER.size  # 32
 
 
 REASONS = frozenset(
@@ -94,6 +120,10 @@ class Header:
     flags: int
     session: int
     seq: int
+    epoch: int = 0
+    version: int = VERSION
+    length: int = 0
+    """Payload length [bytes]."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -143,18 +173,48 @@ class ControlPacket:
         return self.start_tick + int(self.values.shape[1])
 
 
-def state_packet_size(n_axes: int, *, authenticated: bool = True) -> int:
-    return HEADER_SIZE + _STATE.size + 32 * n_axes + (TAG_SIZE if authenticated else 0)
+@dataclass(frozen=True, slots=True)
+class HelloPacket:
+    """The controller's challenge: "echo my epoch", in answer to state ``answer_tick``.
+
+    It carries the controller's fresh epoch in the header; the plant echoes that epoch in its
+    next state packets, which proves to the controller that they are fresh (see
+    :mod:`npcs.network.auth`).
+    """
+
+    answer_tick: int
 
 
-def control_packet_size(n_axes: int, count: int, *, authenticated: bool = True) -> int:
-    return HEADER_SIZE + _CONTROL.size + 8 * n_axes * count + (TAG_SIZE if authenticated else 0)
+Packet = StatePacket | ControlPacket | HelloPacket
+
+
+def tag_size(version: int, authenticated: bool = True) -> int:
+    """Bytes of the tag that ends a datagram of ``version``."""
+    if not authenticated:
+        return 0
+    return AEAD_TAG_SIZE if version == VERSION_AEAD else TAG_SIZE
+
+
+def state_packet_size(n_axes: int, *, authenticated: bool = True, version: int = VERSION) -> int:
+    return HEADER_SIZE + _STATE.size + 32 * n_axes + tag_size(version, authenticated)
+
+
+def control_packet_size(
+    n_axes: int, count: int, *, authenticated: bool = True, version: int = VERSION
+) -> int:
+    return HEADER_SIZE + _CONTROL.size + 8 * n_axes * count + tag_size(version, authenticated)
 
 
 def encode(
-    packet: StatePacket | ControlPacket, *, session: int = 0, seq: int = 0, flags: int | None = None
+    packet: Packet,
+    *,
+    session: int = 0,
+    seq: int = 0,
+    flags: int | None = None,
+    epoch: int = 0,
+    version: int = VERSION,
 ) -> bytes:
-    """Bytes of ``packet`` without a tag (see :func:`sign`)."""
+    """Bytes of ``packet`` (header and clear payload) without a tag (see :mod:`.auth`)."""
     if isinstance(packet, StatePacket):
         n = packet.samples.shape[0]
         if not 1 <= n <= MAX_AXES:
@@ -163,7 +223,7 @@ def encode(
         body += np.ascontiguousarray(packet.samples, dtype=">f8").tobytes()
         kind = STATE
         fl = packet.flags if flags is None else flags
-    else:
+    elif isinstance(packet, ControlPacket):
         n, count = packet.values.shape
         if not 1 <= n <= MAX_AXES or not 1 <= count <= MAX_COUNT:
             raise ValueError(f"bad control packet shape {packet.values.shape}")
@@ -171,12 +231,16 @@ def encode(
         body += np.ascontiguousarray(packet.values, dtype=">f8").tobytes()
         kind = CONTROL
         fl = 0 if flags is None else flags
-    return _HEADER.pack(MAGIC, VERSION, kind, fl, len(body), session, seq) + body
+    else:
+        body = _HELLO.pack(packet.answer_tick)
+        kind = HELLO
+        fl = 0 if flags is None else flags
+    return _HEADER.pack(MAGIC, version, kind, fl, len(body), session, epoch, seq) + body
 
 
 def sign(key: bytes, data: bytes) -> bytes:
     """``data`` with its HMAC-SHA256 tag appended."""
-    return data + hmac.new(key, data, hashlib.sha256).digest()
+    return data + hmac.digest(key, data, "sha256")
 
 
 def verify(key: bytes, datagram: bytes) -> bytes:
@@ -184,26 +248,57 @@ def verify(key: bytes, datagram: bytes) -> bytes:
     if len(datagram) < HEADER_SIZE + TAG_SIZE:
         raise WireError("short", f"{len(datagram)} bytes")
     data, tag = datagram[:-TAG_SIZE], datagram[-TAG_SIZE:]
-    if not hmac.compare_digest(hmac.new(key, data, hashlib.sha256).digest(), tag):
+    if not hmac.compare_digest(hmac.digest(key, data, "sha256"), tag):
         raise WireError("auth", "bad tag")
-    return data
+    return bytes(data)
 
 
-def decode(data: bytes) -> tuple[Header, StatePacket | ControlPacket]:
-    """Parse untagged packet bytes; every check failure is a :class:`WireError`."""
+def peek(datagram: bytes | bytearray | memoryview, *, tag: int) -> Header:
+    """The header of a received datagram after the checks that need no key.
+
+    Magic, version, type and the payload length against the datagram's size (with a tag of
+    ``tag`` bytes at its end): what a flood of garbage fails at the cost of one ``unpack``,
+    before any MAC is computed. Nothing in the returned header is trusted yet.
+    """
+    size = len(datagram)
+    if size < HEADER_SIZE + tag:
+        raise WireError("short", f"{size} bytes")
+    magic, version, kind, flags, plen, session, epoch, seq = _HEADER.unpack_from(datagram, 0)
+    if magic != MAGIC:
+        raise WireError("magic")
+    if version not in VERSIONS:
+        raise WireError("version", str(version))
+    if plen != size - HEADER_SIZE - tag:
+        raise WireError("length", f"header says {plen}, got {size - HEADER_SIZE - tag}")
+    if kind not in TYPES:
+        raise WireError("type", str(kind))
+    return Header(kind, flags, session, seq, epoch, version, plen)
+
+
+def _floats(data: bytes, offset: int) -> FloatArray:
+    v = np.frombuffer(data, dtype=">f8", offset=offset).astype(np.float64)
+    if not np.isfinite(v).all():
+        raise WireError("nonfinite")
+    if v.size and np.abs(v).max() > MAX_VALUE:
+        raise WireError("range", f"a value beyond {MAX_VALUE:g}")
+    return v
+
+
+def decode(data: bytes | bytearray | memoryview) -> tuple[Header, Packet]:
+    """Parse untagged packet bytes (header and clear payload); every failure is a :class:`WireError`."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WireError("type", "not bytes")
     data = bytes(data)
     if len(data) < HEADER_SIZE:
         raise WireError("short", f"{len(data)} bytes")
-    magic, version, kind, flags, plen, session, seq = _HEADER.unpack_from(data, 0)
+    magic, version, kind, flags, plen, session, epoch, seq = _HEADER.unpack_from(data, 0)
     if magic != MAGIC:
         raise WireError("magic")
-    if version != VERSION:
+    if version not in VERSIONS:
         raise WireError("version", str(version))
     if plen != len(data) - HEADER_SIZE:
         raise WireError("length", f"header says {plen}, got {len(data) - HEADER_SIZE}")
-    header = Header(kind, flags, session, seq)
+    header = Header(kind, flags, session, seq, epoch, version, plen)
     if kind == STATE:
         if plen < _STATE.size:
             raise WireError("length", "state payload too short")
@@ -216,9 +311,7 @@ def decode(data: bytes) -> tuple[Header, StatePacket | ControlPacket]:
             raise WireError("length", "state payload size does not match n_axes")
         if tick >= MAX_TICK or not -1 <= ans < MAX_TICK or not -1 <= arr < MAX_TICK:
             raise WireError("range", "tick out of range")
-        samples = np.frombuffer(data, dtype=">f8", offset=HEADER_SIZE + _STATE.size).astype(np.float64)
-        if not np.isfinite(samples).all():
-            raise WireError("nonfinite")
+        samples = _floats(data, HEADER_SIZE + _STATE.size)
         return header, StatePacket(tick, samples.reshape(n, 4), ans, arr, flags)
     if kind == CONTROL:
         if plen < _CONTROL.size:
@@ -232,8 +325,15 @@ def decode(data: bytes) -> tuple[Header, StatePacket | ControlPacket]:
             raise WireError("length", "control payload size does not match its shape")
         if answer >= MAX_TICK or start >= MAX_TICK:
             raise WireError("range", "tick out of range")
-        values = np.frombuffer(data, dtype=">f8", offset=HEADER_SIZE + _CONTROL.size).astype(np.float64)
-        if not np.isfinite(values).all():
-            raise WireError("nonfinite")
+        values = _floats(data, HEADER_SIZE + _CONTROL.size)
         return header, ControlPacket(answer, start, values.reshape(n, count), seq)
+    if kind == HELLO:
+        if plen != _HELLO.size:
+            raise WireError("length", "hello payload must be 8 bytes")
+        if flags != 0:
+            raise WireError("reserved", "hello flags must be zero")
+        (answer,) = _HELLO.unpack_from(data, HEADER_SIZE)
+        if answer >= MAX_TICK:
+            raise WireError("range", "tick out of range")
+        return header, HelloPacket(answer)
     raise WireError("type", str(kind))

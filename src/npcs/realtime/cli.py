@@ -74,8 +74,26 @@ def register(sub: Any) -> None:
 
 def _add_key_args(p: argparse.ArgumentParser, *, realtime: bool = False) -> None:
     extra = "; default: $NPCS_KEY, else a one-run key" if realtime else "; default: $NPCS_KEY"
-    p.add_argument("--key-file", type=Path, metavar="FILE", help=f"pre-shared HMAC key (hex){extra}")
-    p.add_argument("--insecure", action="store_true", help="no authentication (no HMAC tags)")
+    p.add_argument("--key-file", type=Path, metavar="FILE", help=f"pre-shared key (hex){extra}")
+    p.add_argument(
+        "--allow-insecure-key-file",
+        action="store_true",
+        help="use a key file that others may read or write (refused otherwise)",
+    )
+    p.add_argument("--insecure", action="store_true", help="no authentication (no tags); ignores $NPCS_KEY")
+    p.add_argument(
+        "--cipher",
+        choices=("hmac", "aead"),
+        default="hmac",
+        help="hmac: protocol version 2, HMAC-SHA256 tags, clear payloads (default); "
+        "aead: version 3, ChaCha20-Poly1305, payloads encrypted (both ends must agree)",
+    )
+
+
+def _cipher_label(key: bytes | None, cipher: str) -> str:
+    if key is None:
+        return "INSECURE"
+    return "ChaCha20-Poly1305" if cipher == "aead" else "HMAC-SHA256"
 
 
 def _add_hidden_args(p: argparse.ArgumentParser) -> None:
@@ -98,21 +116,31 @@ def _config(args: argparse.Namespace) -> Any:
 
 
 def _key(args: argparse.Namespace, *, required: bool = True) -> bytes | None:
-    from ..network.auth import AuthError, load_key, read_key_file
+    from ..network.auth import KEY_ENV, AuthError, load_key, read_key_file
 
     if args.insecure:
         if args.key_file is not None:
             raise UsageError("--insecure and --key-file exclude each other")
+        if args.cipher == "aead":
+            raise UsageError("--cipher aead needs a key: it cannot run --insecure")
+        if os.environ.get(KEY_ENV) is not None:
+            print(
+                f"npcs {args.command}: warning: ${KEY_ENV} is set but ignored under --insecure",
+                file=sys.stderr,
+            )
         return None
+    key: bytes | None
     try:
-        key, _ = load_key(args.key_file)
         if args.key_file is not None:
-            _, exposed = read_key_file(args.key_file)
-            if exposed:
+            key, exposure = read_key_file(args.key_file, allow_insecure=args.allow_insecure_key_file)
+            if exposure is not None:
                 print(
-                    f"npcs {args.command}: warning: {args.key_file} is readable by others (chmod 600 it)",
+                    f"npcs {args.command}: warning: {args.key_file} is {exposure} "
+                    "(--allow-insecure-key-file; chmod 600 it)",
                     file=sys.stderr,
                 )
+        else:
+            key, _ = load_key(None)
     except AuthError as err:
         raise UsageError(str(err)) from None
     if key is None and required:
@@ -259,7 +287,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     if sock.family != family:
         raise UsageError("--listen and --controller must be the same address family")
     stop = install_stop_handlers(supervised=args.supervised)
-    node = PlantNode(cfg, sock=sock, controller=dest, key=key, session=session)
+    node = PlantNode(cfg, sock=sock, controller=dest, key=key, session=session, cipher=args.cipher)
     node.warm_up()
     node.plant.connect()  # a real robot connects now, not in tick 0
     _priority(cfg, "plant")
@@ -274,7 +302,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     else:
         print(
             f"npcs plant: {here} -> {format_address(dest)}, session {session:016x}, "
-            f"{cfg.sim.duration_s:g} s, {'HMAC-SHA256' if key else 'INSECURE'}",
+            f"{cfg.sim.duration_s:g} s, {_cipher_label(key, args.cipher)}",
             file=sys.stderr,
         )
         epoch = now() + 0.05
@@ -335,7 +363,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
     session = _session(args.session)
     sock = open_socket(args.listen)
     stop = install_stop_handlers(supervised=args.supervised)
-    node = ControllerNode(cfg, sock=sock, key=key, session=session, log_dir=args.raw)
+    node = ControllerNode(cfg, sock=sock, key=key, session=session, log_dir=args.raw, cipher=args.cipher)
     node.warm_up()
     _priority(cfg, "controller")
     here = format_address(sock.getsockname())
@@ -346,7 +374,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
     else:
         which = f"session {session:016x}" if session is not None else "any session"
         print(
-            f"npcs controller: listening on {here}, {which}, {'HMAC-SHA256' if key else 'INSECURE'}"
+            f"npcs controller: listening on {here}, {which}, {_cipher_label(key, args.cipher)}"
             " (Ctrl-C to stop)",
             file=sys.stderr,
         )
@@ -372,7 +400,7 @@ def _announce(run: Any) -> None:
         f"npcs realtime: running {run.cfg.sim.duration_s:g} s: plant {format_address(run.plant_address)}, "
         f"controller {format_address(run.controller_address)}, relay "
         f"{format_address(run.relay.plant_side_address)} / {format_address(run.relay.controller_side_address)}, "
-        f"session {run.session:016x}, {'HMAC-SHA256' if run.key is not None else 'INSECURE'}",
+        f"session {run.session:016x}, {_cipher_label(run.key, run.cipher)}",
         file=sys.stderr,
         flush=True,
     )
@@ -388,6 +416,7 @@ def cmd_realtime(args: argparse.Namespace) -> int:
         cfg,
         key=key,
         insecure=args.insecure,
+        cipher=args.cipher,
         status=(lambda s: live.show(format_status(s))) if live.enabled else None,
         on_start=None if args.quiet else _announce,
     )

@@ -12,6 +12,7 @@ page cache for the parent to read).
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import select
 import socket
@@ -24,13 +25,13 @@ from numpy.typing import NDArray
 
 from ..config import Config
 from ..control.unit import ControlUnit
-from ..network.auth import REJECT_REASONS, PacketGuard
-from ..network.wire import STATE, StatePacket, WireError
+from ..network.auth import REJECT_REASONS, ControllerGuard, Handshake, PlantGuard, connect
+from ..network.wire import Header, Packet, StatePacket, WireError
 from ..plants import make_plants
 from ..reference import ReferenceTable
 from .clock import now
 from .process import StopFlag, SupervisorLink
-from .udp import MAX_DATAGRAM
+from .udp import MAX_DATAGRAM, kernel_drops
 
 __all__ = ["ControllerLog", "ControllerNode", "LOG_COLUMNS", "COUNT_SLOTS"]
 
@@ -38,7 +39,21 @@ FloatArray = NDArray[np.float64]
 
 LOG_COLUMNS = ("session", "tick", "t_recv", "t_done", "seq", "nbytes", "rtt_s", "rtt_sample")
 """Leading columns of a log row; ``3 * n_axes`` estimated parameters follow."""
-COUNT_SLOTS = ("rows", "overflow", "sessions", "old_states", "horizon_overruns", *REJECT_REASONS)
+COUNT_SLOTS = (
+    "rows",
+    "overflow",
+    "sessions",
+    "old_states",
+    "horizon_overruns",
+    "hellos",
+    "nonfinite_out",
+    "kernel_drops",
+    *REJECT_REASONS,
+)
+DRAIN_BURST = 256
+"""Datagrams read in one go before the loop looks at its supervisor and stop flag again."""
+COUNTS_EVERY_S = 0.25
+"""How often the refusal and kernel-drop counters are written to the log under load [s]."""
 
 
 class ControllerLog:
@@ -114,12 +129,14 @@ class ControllerNode:
     key : bytes or None
         Pre-shared HMAC key; None for an insecure link.
     session : int or None
-        The run's session id; None adopts the first authenticated one, and a new one after
-        ``realtime.session_idle_s`` without a valid packet of the current one.
+        The run's session id; None takes up the first one that completes the handshake, and
+        a new one after ``realtime.session_idle_s`` without a valid packet of the current one.
     log_dir : Path, optional
         Memory-map the log there (see :class:`ControllerLog`).
     capacity : int, optional
         Log rows; default twice the configured run's ticks.
+    cipher : {"hmac", "aead"}
+        Protocol version 2 or 3 (see :mod:`npcs.network.auth`).
     """
 
     def __init__(
@@ -131,6 +148,7 @@ class ControllerNode:
         session: int | None = None,
         log_dir: Path | None = None,
         capacity: int | None = None,
+        cipher: str = "hmac",
     ) -> None:
         self.cfg = cfg
         self.sock = sock
@@ -141,31 +159,46 @@ class ControllerNode:
         self.reference = ReferenceTable(reference, self.dt, n_ticks + ctl.horizon + ctl.delay_margin + 2)
         self.n_axes = self.reference.table.shape[0]
         self.fixed_session = session is not None
-        self._last_valid = -np.inf
-        self.guard = PacketGuard(
+        window = cfg.realtime.replay_window
+        self.guard = ControllerGuard(
             key,
-            accept_type=STATE,
             session=session,
-            window=cfg.realtime.replay_window,
-            adopt=None if session is not None else self._may_adopt,
+            idle_s=cfg.realtime.session_idle_s,
+            window=window,
+            max_rate_hz=2.0 / self.dt,  # the plant sends one state packet a tick
+            hello_interval_s=self.dt / 2,
+            cipher=cipher,
         )
         self.log = ControllerLog(2 * n_ticks + 1024 if capacity is None else capacity, self.n_axes, log_dir)
         self.unit = self._new_unit()
-        self._session_index = 0 if session is not None else -1
-        if session is not None:
-            self.log.add("sessions")
-        self._pending_adoption = False
+        self._session_index = -1
+        self._session_id: int | None = None
         self.initial_theta = self.unit.theta.copy()
+        # ticks: within the configured run (the reference is tabulated that far) and no
+        # further ahead of the newest than the plant can have ticked since
+        self.tick_limit = n_ticks + window
+        self._newest_tick = -1
+        self._t_newest = 0.0
+        self._t_now = 0.0
+        self._buf = bytearray(MAX_DATAGRAM)
+        self._view = memoryview(self._buf)
+        self._counts_due = 0.0
 
     def _new_unit(self) -> ControlUnit:
         return ControlUnit(self.cfg.controller, time_step=self.dt, reference=self.reference)
 
-    def _may_adopt(self, session: int) -> bool:
-        idle = now() - self._last_valid
-        if self.guard.session is None or idle > self.cfg.realtime.session_idle_s:
-            self._pending_adoption = True
-            return True
-        return False
+    def _check(self, header: Header, pkt: Packet) -> str | None:
+        """The controller's own checks on a state packet, before its number is recorded."""
+        assert isinstance(pkt, StatePacket)
+        if pkt.n_axes != self.n_axes:
+            return "axes"
+        if pkt.tick >= self.tick_limit:
+            return "range"
+        if self._newest_tick >= 0 and not self.guard.adopted:
+            ahead = self.guard.window_size + 2.0 * (self._t_now - self._t_newest) / self.dt
+            if pkt.tick - self._newest_tick > ahead:
+                return "too_new"
+        return None
 
     def warm_up(self) -> None:
         """Compile and load the numerical kernels before the first real packet."""
@@ -174,38 +207,51 @@ class ControllerNode:
         for k in range(4):
             samples = np.zeros((na, 4))
             unit.on_state(StatePacket(k, samples, k - 2 if k >= 2 else -1, k if k >= 2 else -1))
-        probe = PacketGuard(self.guard.key, accept_type=STATE, session=1)
-        probe.open(probe.seal(StatePacket(0, np.zeros((na, 4)))))
+        probe = ControllerGuard(self.guard.key, cipher=self.guard.cipher)
+        peer = PlantGuard(self.guard.key, session=1, cipher=self.guard.cipher)
+        connect(peer, probe, samples=np.zeros((na, 4)))
+        peer.open(probe.seal(unit.on_state(StatePacket(9, np.zeros((na, 4)))) or _never()))
         gc.collect()
         gc.freeze()
 
-    def handle(self, data: bytes, addr: Any, t_recv: float) -> bool:
+    def handle(self, data: bytes | memoryview, addr: Any, t_recv: float) -> bool:
         """Check one datagram and answer it; True when a control packet was sent."""
         guard = self.guard
+        self._t_now = t_recv
         try:
-            _, sp = guard.open(data)
-        except WireError:
-            self._sync_rejects()
+            _, sp = guard.open(data, t_recv, check=self._check)
+        except Handshake as hs:
+            hello = guard.hello(hs.session, hs.tick, t_recv)
+            if hello is not None:
+                self.log.add("hellos")
+                with contextlib.suppress(OSError):
+                    self.sock.sendto(hello, addr)
             return False
-        assert isinstance(sp, StatePacket)
-        if self._pending_adoption:
-            self._pending_adoption = False
+        except WireError:
+            self._rejects_dirty = True
+            return False
+        if guard.adopted and guard.session != self._session_id:
+            self._session_id = guard.session
             self._session_index += 1
             self.log.add("sessions")
             if self._session_index > 0:
                 self.unit = self._new_unit()
-        if sp.n_axes != self.n_axes:
-            guard.reject("axes")
-            self._sync_rejects()
-            return False
-        self._last_valid = t_recv
+            self._newest_tick = -1
+        if sp.tick > self._newest_tick:
+            self._newest_tick, self._t_newest = sp.tick, t_recv
         unit = self.unit
         n_rtt = len(unit.rtt_samples)
         overruns = unit.horizon_overruns
         cp = unit.on_state(sp)
         seq = -1.0
         nbytes = 0
-        if cp is not None:
+        if cp is not None and not np.isfinite(cp.values).all():
+            # a keyed peer's extreme values drove the numerics out of range: start afresh
+            # rather than answer with (or ever plan from) non-finite inputs
+            self.log.add("nonfinite_out")
+            self.unit = self._new_unit()
+            cp = None
+        elif cp is not None:
             out = guard.seal(cp)
             seq = float(guard.next_seq - 1)
             try:
@@ -234,10 +280,21 @@ class ControllerNode:
         )
         return cp is not None
 
+    _rejects_dirty = False
+
     def _sync_rejects(self) -> None:
+        """Copy the guard's refusal counters into the log (not per datagram: a flood's cost)."""
         base = len(COUNT_SLOTS) - len(REJECT_REASONS)
         for i, reason in enumerate(REJECT_REASONS):
             self.log.counts[base + i] = self.guard.rejected.get(reason, 0)
+        self._rejects_dirty = False
+
+    def _sync_counts(self, t: float, *, force: bool = False) -> None:
+        if self._rejects_dirty or force:
+            self._sync_rejects()
+        if force or t >= self._counts_due:
+            self._counts_due = t + COUNTS_EVERY_S
+            self.log.counts[COUNT_SLOTS.index("kernel_drops")] = kernel_drops(self.sock)
 
     def serve(
         self,
@@ -247,7 +304,7 @@ class ControllerNode:
         on_idle: Callable[[], None] | None = None,
     ) -> None:
         """Answer state packets until a stop request (signal, ``stop`` line, or parent gone)."""
-        sock = self.sock
+        sock, buf, view = self.sock, self._buf, self._view
         rfds: list[Any] = [sock] if link is None else [sock, link]
         gc.disable()
         try:
@@ -255,30 +312,35 @@ class ControllerNode:
                 ready, _, _ = select.select(rfds, [], [], 0.2)
                 for r in ready:
                     if r is sock:
-                        while True:
+                        for _ in range(DRAIN_BURST):
                             try:
-                                data, addr = sock.recvfrom(MAX_DATAGRAM)
+                                n, addr = sock.recvfrom_into(buf)
                             except (BlockingIOError, InterruptedError):
                                 break
                             except ConnectionRefusedError:
                                 continue
-                            self.handle(data, addr, now())
+                            self.handle(view[:n], addr, now())
                     elif link is not None:
                         for cmd in link.commands():
                             if cmd == "stop":
                                 stop.request()
                         if link.eof:
                             rfds.remove(link)
+                self._sync_counts(now())
                 if on_idle is not None:
                     on_idle()
         finally:
             gc.enable()
-            self._sync_rejects()
+            self._sync_counts(now(), force=True)
 
     def summary(self) -> dict[str, Any]:
         """Counters and compute-time percentiles of what was logged."""
         rows, counts = self.log.snapshot()
         return controller_summary(rows, counts)
+
+
+def _never() -> Any:
+    raise RuntimeError("the warm-up's control unit answered nothing")
 
 
 def controller_summary(rows: FloatArray, counts: dict[str, int]) -> dict[str, Any]:
@@ -300,5 +362,8 @@ def controller_summary(rows: FloatArray, counts: dict[str, int]) -> dict[str, An
         "old_states": counts.get("old_states", 0),
         "horizon_overruns": counts.get("horizon_overruns", 0),
         "log_overflow": counts.get("overflow", 0),
+        "hellos_sent": counts.get("hellos", 0),
+        "nonfinite_out": counts.get("nonfinite_out", 0),
+        "kernel_drops": counts.get("kernel_drops", 0),
         "packets_rejected": {r: counts.get(r, 0) for r in REJECT_REASONS},
     }

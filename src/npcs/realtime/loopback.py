@@ -135,6 +135,8 @@ class LoopbackRun:
         The pre-shared key; None with ``insecure``, else a one-run key is made.
     insecure : bool
         Run without authentication (no tags).
+    cipher : {"hmac", "aead"}
+        Protocol version 2 (HMAC-SHA256) or 3 (ChaCha20-Poly1305) between the nodes.
     tap : callable(direction, datagram, time), optional
         Sees every datagram the relay forwards (tests use it to record packets to replay).
     schedule : sequence of (seconds after tick 0, callable(run))
@@ -155,6 +157,7 @@ class LoopbackRun:
         *,
         key: bytes | None = None,
         insecure: bool = False,
+        cipher: str = "hmac",
         tap: Callable[[str, bytes, float], None] | None = None,
         schedule: Sequence[tuple[float, Hook]] = (),
         status: Callable[[dict[str, Any]], None] | None = None,
@@ -164,6 +167,7 @@ class LoopbackRun:
     ) -> None:
         self.cfg = cfg
         self.insecure = insecure
+        self.cipher = cipher
         self.key = None if insecure else (key if key is not None else generate_key())
         self.session = new_session_id()
         self.tap = tap
@@ -199,6 +203,8 @@ class LoopbackRun:
         ]
         if self.insecure:
             cmd.append("--insecure")
+        else:
+            cmd += ["--cipher", self.cipher]
         err_path = workdir / f"{name}.stderr"
         with open(err_path, "wb") as err:
             proc = subprocess.Popen(

@@ -11,7 +11,7 @@ Every tick ``k``, at its absolute deadline, in the offline runner's order:
 
 The compensator brakes when no valid packet has come for ``realtime.watchdog_s`` past the
 end of the newest sequence: that is the watchdog, and it releases as soon as a valid packet
-arrives. Every received datagram goes through a :class:`~npcs.network.auth.PacketGuard`
+arrives. Every received datagram goes through a :class:`~npcs.network.auth.PlantGuard`
 (length, version, authentication, direction, session, replay, finiteness) and then the
 plant's own checks (number of axes, answering a state that was sent); a failure is counted
 by reason and the packet is dropped before it reaches the compensator.
@@ -33,12 +33,14 @@ from numpy.typing import NDArray
 
 from ..config import Config
 from ..control.lqr import axis_lqr_gain
-from ..network.auth import PacketGuard
+from ..network.auth import ControllerGuard, PlantGuard, connect
 from ..network.wire import (
-    CONTROL,
     FLAG_BRAKING,
     FLAG_CLAMPED,
     ControlPacket,
+    Header,
+    HelloPacket,
+    Packet,
     StatePacket,
     WireError,
 )
@@ -47,7 +49,7 @@ from ..reference import ReferenceTable
 from ..sim.offline import make_compensator
 from .clock import TickClock, now
 from .process import StopFlag, SupervisorLink
-from .udp import MAX_DATAGRAM, Address
+from .udp import MAX_DATAGRAM, Address, kernel_drops
 
 __all__ = ["PlantRecord", "PlantNode", "brake_episodes"]
 
@@ -56,6 +58,8 @@ FloatArray = NDArray[np.float64]
 STATUS_EVERY_S = 0.25
 TICK_DRAIN_LIMIT = 64
 """At most this many datagrams are read at the tick itself; the rest wait for the idle time."""
+TICK_DRAIN_S = 0.0005
+"""And for at most this long [s], whatever arrives: a flood costs the tick no more."""
 
 
 @dataclass
@@ -147,6 +151,8 @@ class PlantNode:
         Pre-shared HMAC key; None for an insecure link.
     session : int
         This run's session id.
+    cipher : {"hmac", "aead"}
+        Protocol version 2 or 3 (see :mod:`npcs.network.auth`).
     """
 
     def __init__(
@@ -157,12 +163,21 @@ class PlantNode:
         controller: Address,
         key: bytes | None,
         session: int,
+        cipher: str = "hmac",
     ) -> None:
         self.cfg = cfg
         self.sock = sock
         self.controller = controller
         self.session = session
-        self.guard = PacketGuard(key, accept_type=CONTROL, session=session, window=cfg.realtime.replay_window)
+        self.guard = PlantGuard(
+            key,
+            session=session,
+            window=cfg.realtime.replay_window,
+            max_rate_hz=2.0 / cfg.sim.time_step_s,  # the controller answers at most every state
+            cipher=cipher,
+        )
+        self._buf = bytearray(MAX_DATAGRAM)
+        self._view = memoryview(self._buf)
         self.n_ticks = cfg.n_ticks
         self.plant, self.ideal, reference = make_plants(cfg, self.n_ticks)
         self.n_axes = self.plant.n_axes
@@ -181,6 +196,7 @@ class PlantNode:
             "control_packets_valid": 0,
             "arrival_log_overflow": 0,
             "status_dropped": 0,
+            "kernel_drops": 0,
         }
 
     def warm_up(self) -> None:
@@ -196,39 +212,47 @@ class PlantNode:
                 p.theta_at(k)
                 _ = p.state
                 p.step(k, comp.input_for(k, y[:, 1]) if p is plant else u)
-        probe = PacketGuard(self.guard.key, accept_type=CONTROL, session=1)
-        probe.open(probe.seal(ControlPacket(0, 0, np.zeros((self.n_axes, 2)))))
+        probe = PlantGuard(self.guard.key, session=1, cipher=self.guard.cipher)
+        peer = ControllerGuard(self.guard.key, cipher=self.guard.cipher)
+        connect(probe, peer, samples=np.zeros((self.n_axes, 4)))
+        probe.open(peer.seal(ControlPacket(0, 0, np.zeros((self.n_axes, 2)))), 0.0)
+        self._receive(1)  # the receive path, on whatever (nothing valid) waits before tick 0
         gc.collect()
         gc.freeze()
 
     # ------------------------------------------------------------------ receiving
 
-    def _accept(self, data: bytes, t_arr: float) -> None:
-        """Run every check on one datagram; a valid control packet goes to the inbox."""
-        try:
-            header, pkt = self.guard.open(data)
-        except WireError:
-            return
+    def _check(self, header: Header, pkt: Packet) -> str | None:
+        """The plant's own checks on a control packet, before its number is recorded."""
         assert isinstance(pkt, ControlPacket)
         if pkt.values.shape[0] != self.n_axes:
-            self.guard.reject("axes")
-            return
+            return "axes"
         if pkt.answer_tick > self._last_sent:
-            self.guard.reject("future")
+            return "future"
+        return None
+
+    def _accept(self, data: bytes | memoryview, t_arr: float) -> None:
+        """Run every check on one datagram; a valid control packet goes to the inbox."""
+        try:
+            header, pkt = self.guard.open(data, t_arr, check=self._check)
+        except WireError:
             return
+        if isinstance(pkt, HelloPacket):
+            return  # the guard took it: the state packets now echo its epoch
         self.counts["control_packets_valid"] += 1
         self._inbox.append((pkt, header.seq, t_arr))
 
     def _receive(self, limit: int, until: float | None = None) -> None:
-        sock = self.sock
+        """Read and check at most ``limit`` datagrams, and none after ``until``."""
+        sock, buf, view = self.sock, self._buf, self._view
         for _ in range(limit):
             try:
-                data = sock.recv(MAX_DATAGRAM)
+                n = sock.recv_into(buf)
             except (BlockingIOError, InterruptedError):
                 return
             except ConnectionRefusedError:
                 continue
-            self._accept(data, now())
+            self._accept(view[:n], now())
             if until is not None and now() >= until:
                 return
 
@@ -324,7 +348,7 @@ class PlantNode:
                 t_state[k] = now()
                 self._last_sent = k
                 # 2. every valid control packet that came by now
-                self._receive(TICK_DRAIN_LIMIT)
+                self._receive(TICK_DRAIN_LIMIT, until=now() + TICK_DRAIN_S)
                 if self._inbox:
                     for pkt, seq, t_arr in self._inbox:
                         ok = comp.receive(pkt, k)
@@ -362,7 +386,7 @@ class PlantNode:
                     flags |= FLAG_BRAKING
                 ticks_run = k + 1
                 work[k] = now() - t0
-                if np.abs(x[:, 0] - xi[:, 0]).max() > divergence:
+                if not np.abs(x[:, 0] - xi[:, 0]).max() <= divergence:  # NaN diverged too
                     diverged = True
                     break
                 if k % status_every == 0 and (link is not None or on_status is not None):
@@ -390,6 +414,8 @@ class PlantNode:
             gc.enable()
         if link is not None:
             self.counts["status_dropped"] = link.dropped
+        self.counts["kernel_drops"] = kernel_drops(sock)
+        self.counts["epochs_adopted"] = guard.epochs_adopted
         self.counts.update(
             {
                 "late_ticks": late,

@@ -28,6 +28,7 @@ import numpy as np
 
 from ..config import Config
 from ..network.channel import Channel, make_channels
+from ..network.wire import HEADER_SIZE
 from .clock import now, percentiles
 from .udp import Address, drain, open_socket
 
@@ -39,7 +40,7 @@ _SEQ = struct.Struct("!Q")
 
 def _seq_of(data: bytes) -> int:
     """The sequence number field of a datagram's header, -1 when it is too short to have one."""
-    return int(_SEQ.unpack_from(data, 16)[0]) if len(data) >= 24 else -1
+    return int(_SEQ.unpack_from(data, HEADER_SIZE - 8)[0]) if len(data) >= HEADER_SIZE else -1
 
 
 class Direction:

@@ -204,6 +204,7 @@ def assemble(
             "feedback_delay_p99_s": fb_p99,
             "packets_rejected": {"plant": rejected_plant, "controller": rejected_ctrl},
             "packets_rejected_total": sum(rejected_plant.values()) + sum(rejected_ctrl.values()),
+            "kernel_drops": {"plant": pc.get("kernel_drops"), "controller": csum["kernel_drops"]},
             "watchdog_s": cfg.realtime.watchdog_s,
             "brake_episodes": [list(e) for e in episodes],
             "first_control_s": first_control_s,

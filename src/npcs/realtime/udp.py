@@ -7,7 +7,16 @@ from typing import Any
 
 from ..cli import UsageError
 
-__all__ = ["Address", "parse_address", "resolve", "open_socket", "format_address", "drain", "MAX_DATAGRAM"]
+__all__ = [
+    "Address",
+    "parse_address",
+    "resolve",
+    "open_socket",
+    "format_address",
+    "drain",
+    "kernel_drops",
+    "MAX_DATAGRAM",
+]
 
 Address = tuple[Any, ...]
 """A socket address as ``socket`` uses it: ``(host, port)`` or ``(host, port, flow, scope)``."""
@@ -74,3 +83,28 @@ def drain(sock: socket.socket, limit: int = 1 << 30) -> list[tuple[bytes, Addres
             continue
         out.append((data, addr))
     return out
+
+
+def kernel_drops(sock: socket.socket) -> int:
+    """Datagrams the kernel dropped for ``sock`` (its receive queue was full), -1 if unknown.
+
+    Read from the ``drops`` column of ``/proc/self/net/udp`` (or ``udp6``), matched by the
+    socket's inode: the drops a node never sees, so no receive path can count them.
+    """
+    import os
+
+    try:
+        inode = str(os.fstat(sock.fileno()).st_ino)
+    except OSError:
+        return -1
+    for name in ("udp", "udp6"):
+        try:
+            with open(f"/proc/self/net/{name}", encoding="ascii") as fh:
+                next(fh, None)
+                for line in fh:
+                    fields = line.split()
+                    if len(fields) >= 13 and fields[9] == inode:
+                        return int(fields[12])
+        except (OSError, ValueError):
+            continue
+    return -1
