@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from ..config import Config
 from ..control.unit import ControlUnit
 from ..network.auth import REJECT_REASONS, ControllerGuard, Handshake, PlantGuard, connect
-from ..network.wire import Header, Packet, StatePacket, WireError
+from ..network.wire import MAX_VALUE, Header, Packet, StatePacket, WireError
 from ..plants import make_plants
 from ..reference import ReferenceTable
 from .clock import now
@@ -252,6 +252,7 @@ class ControllerNode:
             self.unit = self._new_unit()
             cp = None
         elif cp is not None:
+            np.clip(cp.values, -MAX_VALUE, MAX_VALUE, out=cp.values)  # what the codec takes in
             out = guard.seal(cp)
             seq = float(guard.next_seq - 1)
             try:
