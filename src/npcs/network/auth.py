@@ -67,7 +67,7 @@ from .wire import (
     WireError,
     decode,
     encode,
-    peek,
+    scan,
 )
 from .wire import REASONS as WIRE_REASONS
 
@@ -354,7 +354,7 @@ class _Clear:
     def seal(self, data: bytes, header: Header) -> bytes:
         return data
 
-    def open(self, datagram: Any, header: Header) -> bytes:
+    def open(self, datagram: Any, header: Header) -> bytes | None:
         return bytes(datagram)
 
 
@@ -370,11 +370,12 @@ class _Hmac:
     def seal(self, data: bytes, header: Header) -> bytes:
         return data + hmac.digest(self.key, data, "sha256")
 
-    def open(self, datagram: Any, header: Header) -> bytes:
-        data = bytes(datagram[:-TAG_SIZE])
-        if not hmac.compare_digest(hmac.digest(self.key, data, "sha256"), bytes(datagram[-TAG_SIZE:])):
-            raise WireError("auth", "bad tag")
-        return data
+    def open(self, datagram: Any, header: Header) -> bytes | None:
+        """The datagram without its tag; None when the tag is wrong."""
+        view = memoryview(datagram)
+        if not hmac.compare_digest(hmac.digest(self.key, view[:-TAG_SIZE], "sha256"), view[-TAG_SIZE:]):
+            return None
+        return bytes(view[:-TAG_SIZE])
 
 
 class _Aead:
@@ -419,7 +420,8 @@ class _Aead:
         head = data[:HEADER_SIZE]
         return head + self._aead(header).encrypt(nonce, data[HEADER_SIZE:], head)
 
-    def open(self, datagram: Any, header: Header) -> bytes:
+    def open(self, datagram: Any, header: Header) -> bytes | None:
+        """Header and decrypted payload; None when the tag is wrong."""
         from cryptography.exceptions import InvalidTag
 
         nonce = b"\0\0\0\0" + header.seq.to_bytes(8, "big")
@@ -427,7 +429,7 @@ class _Aead:
         try:
             body = self._aead(header).decrypt(nonce, bytes(datagram[HEADER_SIZE:]), head)
         except InvalidTag:
-            raise WireError("auth", "bad tag") from None
+            return None
         return head + body
 
 
@@ -516,10 +518,9 @@ class PacketGuard:
 
     def _peek(self, datagram: Any) -> Header:
         """Every check that needs no key; raises the counted :class:`WireError`."""
-        try:
-            h = peek(datagram, tag=self._prot.tag)
-        except WireError as err:
-            raise self.reject(err.reason) from None
+        h = scan(datagram, self._prot.tag)
+        if isinstance(h, str):
+            raise self.reject(h)
         if h.version != self.version:
             raise self.reject("version")
         if h.type not in self.accept_types:
@@ -528,8 +529,11 @@ class PacketGuard:
 
     def _open(self, datagram: Any, h: Header) -> Packet:
         """Tag (and decryption), then the codec's checks on the authentic bytes."""
+        data = self._prot.open(datagram, h)
+        if data is None:
+            raise self.reject("auth")
         try:
-            _, pkt = decode(self._prot.open(datagram, h))
+            _, pkt = decode(data)
         except WireError as err:
             raise self.reject(err.reason) from None
         return pkt

@@ -33,6 +33,7 @@ from __future__ import annotations
 import hmac
 import struct
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -62,6 +63,7 @@ __all__ = [
     "encode",
     "decode",
     "peek",
+    "scan",
     "sign",
     "verify",
     "tag_size",
@@ -114,8 +116,9 @@ class WireError(ValueError):
         self.reason = reason
 
 
-@dataclass(frozen=True, slots=True)
-class Header:
+class Header(NamedTuple):
+    """A datagram's header fields (a tuple: built for every datagram that arrives)."""
+
     type: int
     flags: int
     session: int
@@ -260,18 +263,26 @@ def peek(datagram: bytes | bytearray | memoryview, *, tag: int) -> Header:
     ``tag`` bytes at its end): what a flood of garbage fails at the cost of one ``unpack``,
     before any MAC is computed. Nothing in the returned header is trusted yet.
     """
+    h = scan(datagram, tag)
+    if isinstance(h, str):
+        raise WireError(h)
+    return h
+
+
+def scan(datagram: bytes | bytearray | memoryview, tag: int) -> Header | str:
+    """:func:`peek` without an exception: the header, or the reason it is refused (the hot path)."""
     size = len(datagram)
     if size < HEADER_SIZE + tag:
-        raise WireError("short", f"{size} bytes")
+        return "short"
     magic, version, kind, flags, plen, session, epoch, seq = _HEADER.unpack_from(datagram, 0)
     if magic != MAGIC:
-        raise WireError("magic")
+        return "magic"
     if version not in VERSIONS:
-        raise WireError("version", str(version))
+        return "version"
     if plen != size - HEADER_SIZE - tag:
-        raise WireError("length", f"header says {plen}, got {size - HEADER_SIZE - tag}")
+        return "length"
     if kind not in TYPES:
-        raise WireError("type", str(kind))
+        return "type"
     return Header(kind, flags, session, seq, epoch, version, plen)
 
 

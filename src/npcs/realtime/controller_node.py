@@ -52,6 +52,10 @@ COUNT_SLOTS = (
 )
 DRAIN_BURST = 256
 """Datagrams read in one go before the loop looks at its supervisor and stop flag again."""
+RECEIVE_BUDGET = 512
+"""Datagrams read per plant tick period at most (64,000/s at T = 8 ms, where an honest plant
+sends one); past it the socket rests until the period ends and the kernel drops what
+overflows its queue (counted as ``kernel_drops``): a flood costs a bounded share of a core."""
 COUNTS_EVERY_S = 0.25
 """How often the refusal and kernel-drop counters are written to the log under load [s]."""
 
@@ -307,19 +311,27 @@ class ControllerNode:
         """Answer state packets until a stop request (signal, ``stop`` line, or parent gone)."""
         sock, buf, view = self.sock, self._buf, self._view
         rfds: list[Any] = [sock] if link is None else [sock, link]
+        budget, period_end = RECEIVE_BUDGET, now() + self.dt
         gc.disable()
         try:
             while not stop:
-                ready, _, _ = select.select(rfds, [], [], 0.2)
+                t = now()
+                if t >= period_end:
+                    budget, period_end = RECEIVE_BUDGET, t + self.dt
+                if budget > 0:
+                    ready, _, _ = select.select(rfds, [], [], 0.2)
+                else:  # this period's budget is spent: only the supervisor until it ends
+                    ready, _, _ = select.select([r for r in rfds if r is not sock], [], [], period_end - t)
                 for r in ready:
                     if r is sock:
-                        for _ in range(DRAIN_BURST):
+                        for _ in range(min(DRAIN_BURST, budget)):
                             try:
                                 n, addr = sock.recvfrom_into(buf)
                             except (BlockingIOError, InterruptedError):
                                 break
                             except ConnectionRefusedError:
                                 continue
+                            budget -= 1
                             self.handle(view[:n], addr, now())
                     elif link is not None:
                         for cmd in link.commands():

@@ -60,6 +60,10 @@ TICK_DRAIN_LIMIT = 64
 """At most this many datagrams are read at the tick itself; the rest wait for the idle time."""
 TICK_DRAIN_S = 0.0005
 """And for at most this long [s], whatever arrives: a flood costs the tick no more."""
+RECEIVE_BUDGET = 512
+"""Datagrams read between two ticks at most (64,000/s at T = 8 ms, far above the one control
+packet a tick of an honest controller); past it the socket rests until the next tick and
+the kernel drops what overflows its queue (counted as ``kernel_drops``)."""
 
 
 @dataclass
@@ -242,19 +246,20 @@ class PlantNode:
         self.counts["control_packets_valid"] += 1
         self._inbox.append((pkt, header.seq, t_arr))
 
-    def _receive(self, limit: int, until: float | None = None) -> None:
-        """Read and check at most ``limit`` datagrams, and none after ``until``."""
+    def _receive(self, limit: int, until: float | None = None) -> int:
+        """Read and check at most ``limit`` datagrams, and none after ``until``; how many were read."""
         sock, buf, view = self.sock, self._buf, self._view
-        for _ in range(limit):
+        for i in range(limit):
             try:
                 n = sock.recv_into(buf)
             except (BlockingIOError, InterruptedError):
-                return
+                return i
             except ConnectionRefusedError:
                 continue
             self._accept(view[:n], now())
             if until is not None and now() >= until:
-                return
+                return i + 1
+        return limit
 
     # ------------------------------------------------------------------ the run
 
@@ -305,18 +310,22 @@ class PlantNode:
         missed = 0
         recent_max = 0.0
         wake_until = 0.0
+        budget = RECEIVE_BUDGET
+        resting = [r for r in rfds if r is not sock]
 
         def idle(timeout: float) -> None:
-            ready, _, _ = select.select(rfds, [], [], timeout)
+            nonlocal budget
+            ready, _, _ = select.select(rfds if budget > 0 else resting, [], [], timeout)
             for r in ready:
                 if r is sock:
-                    self._receive(1 << 20, until=wake_until)
+                    budget -= self._receive(budget, until=wake_until)
                 elif link is not None:
                     for cmd in link.commands():
                         if cmd == "stop":
                             stop.request()
                     if link.eof:
                         rfds.remove(link)
+                        resting.clear()
 
         gc.disable()
         try:
@@ -324,6 +333,7 @@ class PlantNode:
                 if stop:
                     break
                 wake_until = clock.deadline(k) - rt.spin_s
+                budget = RECEIVE_BUDGET
                 lat = clock.wait(k, idle)
                 t0 = now()
                 lateness[k] = lat

@@ -44,9 +44,14 @@ def _seq_of(data: bytes) -> int:
 
 
 class Direction:
-    """One direction of the relay: its channel, where it forwards to, and what happened."""
+    """One direction of the relay: its channel, where it forwards to, and what happened.
 
-    def __init__(self, name: str, channel: Channel, out: socket.socket) -> None:
+    Per forwarded datagram it keeps one row (sequence number, applied delay, lateness) in
+    an array allocated, and touched, for the whole run at the start: the relay's memory does
+    not grow while it runs (rows past ``capacity`` are counted, not kept).
+    """
+
+    def __init__(self, name: str, channel: Channel, out: socket.socket, *, capacity: int = 1 << 16) -> None:
         self.name = name
         self.channel = channel
         self.out = out
@@ -56,20 +61,29 @@ class Direction:
         self.foreign = 0
         self.forwarded = 0
         self.send_errors = 0
-        self.seqs: list[int] = []  # header sequence number of each forwarded datagram (-1 unreadable)
-        self.applied: list[float] = []  # delay the channel gave each forwarded datagram [s]
-        self.late: list[float] = []  # forwarding time - due time [s]
+        self.log_overflow = 0
+        # header sequence number (-1 unreadable), applied delay [s], forwarding - due time [s]
+        self._rows = np.full((max(int(capacity), 1), 3), np.nan)
+        self._n = 0
+
+    def record(self, seq: int, applied: float, late: float) -> None:
+        i = self._n
+        if i >= self._rows.shape[0]:
+            self.log_overflow += 1
+            return
+        row = self._rows[i]
+        row[0] = seq
+        row[1] = applied
+        row[2] = late
+        self._n = i + 1
 
     def packets(self) -> np.ndarray:
         """One row per forwarded datagram: sequence number, applied delay [s], lateness [s]."""
-        return np.column_stack(
-            [np.asarray(self.seqs, dtype=float), np.asarray(self.applied), np.asarray(self.late)]
-        ).reshape(-1, 3)
+        return self._rows[: self._n].copy()
 
     def stats(self) -> dict[str, Any]:
-        late = np.asarray(self.late)
-        p50, p99, pmax = percentiles(late, (50.0, 99.0, 100.0))
-        applied = np.asarray(self.applied)
+        rows = self._rows[: self._n]
+        p50, p99, pmax = percentiles(rows[:, 2], (50.0, 99.0, 100.0))
         return {
             "received": self.received,
             "foreign": self.foreign,
@@ -77,7 +91,8 @@ class Direction:
             "queue_drops": self.channel.queue_drops,
             "forwarded": self.forwarded,
             "send_errors": self.send_errors,
-            "applied_delay_mean_s": float(applied.mean()) if applied.size else None,
+            "log_overflow": self.log_overflow,
+            "applied_delay_mean_s": float(rows[:, 1].mean()) if self._n else None,
             "relay_late_p50_s": p50,
             "relay_late_p99_s": p99,
             "relay_late_max_s": pmax,
@@ -108,9 +123,11 @@ class LoopbackRelay:
         self.plant_side = open_socket(f"{host}:0", option="relay")
         self.controller_side = open_socket(f"{host}:0", option="relay")
         fwd, fb = make_channels(cfg)
-        # state packets come in on the plant side and leave from the controller side
-        self.feedback = Direction("feedback", fb, self.controller_side)
-        self.forward = Direction("forward", fwd, self.plant_side)
+        # state packets come in on the plant side and leave from the controller side; one a
+        # tick each way (and the handshake's hellos), with room for a plant that runs late
+        capacity = 2 * cfg.n_ticks + 1024
+        self.feedback = Direction("feedback", fb, self.controller_side, capacity=capacity)
+        self.forward = Direction("forward", fwd, self.plant_side, capacity=capacity)
         self._by_socket = {self.plant_side: self.feedback, self.controller_side: self.forward}
         self.tap = tap
         self.epoch = math.nan
@@ -167,9 +184,7 @@ class LoopbackRelay:
                 continue
             t_out = now()
             d.forwarded += 1
-            d.seqs.append(_seq_of(data))
-            d.applied.append(due - t_in)
-            d.late.append(t_out - due)
+            d.record(_seq_of(data), due - t_in, t_out - due)
             if self.tap is not None:
                 self.tap(d.name, data, t_out)
 
