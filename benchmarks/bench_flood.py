@@ -66,7 +66,7 @@ def flood(ports: list[int], templates: list[bytes], rate: float, duration: float
             b = bufs[j % len(bufs)]
             seq += 1
             b[24:32] = seq.to_bytes(8, "big")  # a fresh number: the window cannot refuse it first
-            try:
+            try:  # noqa: SIM105 - the hot loop: a try costs less than a context manager
                 sock.sendto(b, dests[j])
             except OSError:
                 pass

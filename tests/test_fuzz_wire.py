@@ -168,6 +168,8 @@ def test_a_hundred_thousand_mutations_all_refused(plant_node):
     before = guard.accepted
     total = guard.rejected_total
     n = 100_000
+    originals = set(good)
+    unchanged = 0
     for i in range(n):
         b = bytearray(good[i % len(good)])
         op = i % 5
@@ -185,9 +187,13 @@ def test_a_hundred_thousand_mutations_all_refused(plant_node):
         else:  # header field rewritten
             pos = int(rng.integers(HEADER_SIZE))
             b[pos] = (b[pos] + 1 + int(rng.integers(255))) % 256
+        if bytes(b) in originals:  # a splice can rebuild one (the same last tag byte, 1 in 256)
+            unchanged += 1
+            continue
         plant_node._accept(bytes(b), 0.0)
     plant_node._accept(state, 0.0)  # authentic, but the wrong direction
-    assert guard.rejected_total == total + n + 1
+    assert unchanged < 10
+    assert guard.rejected_total == total + n - unchanged + 1
     assert guard.rejected["direction"] >= 1
     _assert_nothing_applied(plant_node, before)
 

@@ -221,3 +221,70 @@ def test_killed_controller_leaves_the_plant_at_rest():
     assert drift <= v_trip / g + 0.01
     # braking all the way to the end of the run
     assert np.all(np.abs(tr["u"][k_trip + 1 :] + g * tr["y2"][k_trip + 1 :]) < 1e-9)
+
+
+_FLOODER = r"""
+import socket, sys, time
+ports = [int(p) for p in sys.argv[1].split(",")]
+templates = [bytearray(bytes.fromhex(t)) for t in sys.argv[2].split(",")]
+rate, duration = float(sys.argv[3]), float(sys.argv[4])
+for b in templates:
+    b[-1] ^= 0x5A
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+sent = [0] * len(ports)
+seq = 1 << 62
+end = time.monotonic() + duration
+nxt = time.monotonic()
+while time.monotonic() < end:
+    time.sleep(max(nxt - time.monotonic(), 0))
+    nxt += 40 / rate
+    for i in range(40):
+        j = i % len(ports)
+        seq += 1
+        templates[j][24:32] = seq.to_bytes(8, "big")
+        try:
+            s.sendto(templates[j], ("127.0.0.1", ports[j]))
+            sent[j] += 1
+        except OSError:
+            pass
+print(",".join(map(str, sent)))
+"""
+
+
+def test_a_flood_of_bad_tags_at_both_nodes_is_counted_and_the_loop_stays_closed():
+    """20,000 datagrams/s with the run's session, epoch and fresh numbers in clear but a
+    wrong tag, at both nodes for 1.5 s: each one read is refused as ``auth`` (nothing else
+    refused, nothing applied), what the kernel dropped is counted, and the loop stays
+    closed (the flood's timing figures are ``benchmarks/bench_flood.py``'s)."""
+    cfg = load_config(None, ["sim.duration_s=3", "sim.eval_start_s=1"])
+    templates: dict[int, bytes] = {}
+
+    def tap(direction: str, data: bytes, _t: float) -> None:
+        h = peek(data, tag=32)
+        if h.type == CONTROL or h.epoch:
+            templates[h.type] = data
+
+    proc: dict[str, subprocess.Popen[str]] = {}
+
+    def start(run: LoopbackRun) -> None:
+        ports = f"{run.plant_address[1]},{run.controller_address[1]}"
+        hexes = f"{templates[CONTROL].hex()},{templates[1].hex()}"
+        proc["p"] = subprocess.Popen(
+            [sys.executable, "-c", _FLOODER, ports, hexes, "20000", "1.5"], stdout=subprocess.PIPE, text=True
+        )
+
+    result = LoopbackRun(cfg, tap=tap, schedule=[(1.0, start)]).run()
+    out, _ = proc["p"].communicate(timeout=30)
+    sent_plant, sent_ctrl = (int(x) for x in out.split(","))
+    m = result.metrics
+    rej_p, rej_c = m["packets_rejected"]["plant"], m["packets_rejected"]["controller"]
+    drops = m["kernel_drops"]
+    assert sent_plant > 10_000 and sent_ctrl > 10_000  # 20,000/s in all, half to each
+    for rej, sent, dropped in ((rej_p, sent_plant, drops["plant"]), (rej_c, sent_ctrl, drops["controller"])):
+        assert sum(rej.values()) == rej["auth"]  # only the flood is refused, all for its tag
+        assert dropped >= 0 and rej["auth"] + dropped <= sent
+        assert rej["auth"] >= sent // 2  # most of it was read and refused, not left unseen
+    assert m["state_packets_sent"] == cfg.n_ticks and not m["diverged"]
+    assert m["watchdog_trips"] == 0, m["brake_episodes"]
+    assert m["clamped_ticks"] == 0
+    assert m["rss"] <= RSS_FACTOR * simulate(cfg).metrics["rss"]
