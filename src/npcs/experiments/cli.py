@@ -37,6 +37,17 @@ def _add_exec_args(p: argparse.ArgumentParser) -> None:
         "--scheduler", metavar="ADDRESS", help="Dask scheduler, e.g. tcp://host:8786 (with --backend dask)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-retry",
+        action="store_true",
+        help="keep the failed runs of an earlier invocation (default: run them again)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="run into a directory that holds another plan: its runs are kept and reused, "
+        "its table, report and figures replaced by this plan's",
+    )
 
 
 def _check_exec(args: argparse.Namespace) -> None:
@@ -67,7 +78,6 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from ..report.build import build_report
     from .paper import FULL, QUICK, Scale, paper_plan
     from .runner import execute
-    from .store import ResultStore
 
     _check_exec(args)
     scale = QUICK if args.quick else FULL
@@ -94,8 +104,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             RT_QUICK if args.quick else RT_FULL, config_path=args.config, overrides=args.overrides
         )
     out: Path = args.out
-    store = ResultStore(out)
     form = "quick" if args.quick else "full"
+    describe = f"npcs reproduce ({form}, {scale.seeds} seeds" + (", real time)" if rt_specs else ")")
+    store = _open_store(out, args, "reproduce", [*specs, *rt_specs], describe)
     print(f"npcs reproduce ({form}): {len(specs)} runs over {scale.seeds} seeds into {out}/", file=sys.stderr)
     summary = execute(
         specs,
@@ -132,10 +143,40 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     }
     _write_meta(out, {**meta, "command": command, "amplitude": base_cfg.reference.amplitude_m})
     claims, _ = build_report(out, command=command, meta=meta, amplitude=base_cfg.reference.amplitude_m)
-    print(summary.line(), file=sys.stderr)
+    print(_summary_line(summary, store, specs), file=sys.stderr)
     _print_claims(claims)
     print(f"report: {out / 'report.html'}  ({out / 'report.md'}, figures, {out / 'results.parquet'})")
-    return 1 if summary.failed else 0
+    return 1 if summary.failed or store.failed(specs) else 0
+
+
+def _open_store(out: Path, args: argparse.Namespace, kind: str, specs: list[Any], describe: str) -> Any:
+    """The store in ``out`` for this plan: a one-line warning for skipped records, a refusal
+    (exit 2) when it holds another plan unless ``--force``."""
+    from ..errors import UsageError
+    from .store import PlanConflict, ResultStore
+
+    try:
+        store = ResultStore(out, retry=not args.no_retry)
+        replaced = store.claim(kind, specs, describe=describe, force=args.force)
+    except PlanConflict as err:
+        raise UsageError(str(err)) from None
+    warning = store.warning()
+    if warning is not None:
+        print(f"npcs {kind}: warning: {warning}", file=sys.stderr)
+    if replaced:
+        print(
+            f"npcs {kind}: --force: {out}/ now holds this plan; the earlier plan's runs stay in its store",
+            file=sys.stderr,
+        )
+    return store
+
+
+def _summary_line(summary: Any, store: Any, specs: list[Any]) -> str:
+    line = str(summary.line())
+    remaining = store.failed(specs)
+    if remaining > summary.failed:
+        line += f"; {remaining} failed in all (kept with --no-retry)"
+    return line
 
 
 def _check_testbed(cfg: Any) -> None:
@@ -219,7 +260,7 @@ def _value_text(v: Any) -> str:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from .runner import execute
-    from .store import ResultStore, RunSpec
+    from .store import RunSpec
 
     _check_exec(args)
     if not args.grid:
@@ -243,7 +284,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             }
             specs.append(RunSpec("sweep", ",".join(keys), value, seed, cfg, columns=cols))
     out: Path = args.out
-    store = ResultStore(out)
+    describe = f"a sweep of {', '.join(keys)} with {args.seeds} seeds ({len(specs)} runs)"
+    store = _open_store(out, args, "sweep", specs, describe)
     print(
         f"npcs sweep: {len(specs)} runs ({len(specs) // args.seeds} points x {args.seeds} seeds) into {out}/",
         file=sys.stderr,
@@ -257,9 +299,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from ..report.sweep import sweep_report
 
     table = sweep_report(out)
-    print(summary.line(), file=sys.stderr)
+    print(_summary_line(summary, store, specs), file=sys.stderr)
     print(table)
-    return 1 if summary.failed else 0
+    return 1 if summary.failed or store.failed(specs) else 0
 
 
 def cmd_plot(args: argparse.Namespace) -> int:

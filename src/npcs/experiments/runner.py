@@ -6,6 +6,7 @@ store are skipped; a run that raises is recorded with its error and the rest go 
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -23,6 +24,11 @@ def run_one(payload: dict[str, Any]) -> dict[str, Any]:
     """Worker: run one resolved config; never raises (errors come back as records)."""
     from ..sim.offline import simulate
 
+    parent = payload.get("parent")
+    if parent is not None:  # a pool's worker: it must not outlive the sweep that started it
+        from ..realtime.process import exit_with_parent
+
+        exit_with_parent(int(parent))
     t0 = time.perf_counter()
     runner = payload.get("runner", "offline")
     rec: dict[str, Any] = {"id": payload["id"], "keep_trace": payload["keep_trace"], "runner": runner}
@@ -90,7 +96,8 @@ def _iter_loky(todo: list[dict[str, Any]], jobs: int) -> Iterator[dict[str, Any]
     from joblib import Parallel, delayed
 
     par = Parallel(n_jobs=jobs, backend="loky", return_as="generator_unordered", batch_size=1)
-    yield from par(delayed(run_one)(p) for p in todo)
+    me = os.getpid()  # the workers end with this process, however it ends (loky keeps idle ones 5 min)
+    yield from par(delayed(run_one)({**p, "parent": me}) for p in todo)
 
 
 def _iter_dask(todo: list[dict[str, Any]], jobs: int, scheduler: str | None) -> Iterator[dict[str, Any]]:

@@ -29,6 +29,8 @@ __all__ = [
     "raise_priority",
     "lower_priority",
     "tighten_timer_slack",
+    "exit_with_parent",
+    "die_with_parent",
 ]
 
 
@@ -177,3 +179,51 @@ def raise_priority(priority: int) -> str | None:
         reason = getattr(err, "strerror", None) or str(err)
         return f"realtime.priority {priority}: SCHED_FIFO refused ({reason}); running at normal priority"
     return None
+
+
+_WATCHED: set[int] = set()
+
+
+def exit_with_parent(parent: int, *, every_s: float = 0.5, code: int = 3) -> None:
+    """End this process within ``every_s`` once ``parent`` (its parent's pid) is gone.
+
+    A daemon thread polls the parent pid (the process is re-parented when its parent
+    dies, whatever way it died); for worker processes that a pool would otherwise keep
+    alive after a SIGKILL of the process that started them. Idempotent.
+    """
+    import threading
+    import time
+
+    if parent in _WATCHED or os.getpid() == parent:
+        return
+    _WATCHED.add(parent)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every_s)
+        os._exit(code)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> bool:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (PR_SET_PDEATHSIG).
+
+    A backstop for processes that also stop on their own (end of file on a pipe from the
+    parent): the signal comes even after a SIGKILL of the parent. Call it in the child
+    right after it starts; if the parent is already gone by then (re-parented to init), the
+    signal is sent at once. False where unavailable.
+    """
+    import ctypes
+    import ctypes.util
+
+    pr_set_pdeathsig = 1
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        ok = int(libc.prctl(pr_set_pdeathsig, ctypes.c_ulong(sig), 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False
+    if ok and parent == 1:
+        os.kill(os.getpid(), sig)
+    return ok

@@ -77,6 +77,8 @@ def sweep_report(out_dir: str | Path) -> str:
 def _figure(points: dict[tuple[Any, ...], list[dict[str, Any]]], keys: list[str], out: Path) -> bool:
     if not points or not keys:
         return False
+    if not any(r.get("rss") is not None and not r.get("error") for runs in points.values() for r in runs):
+        return False  # every run failed: nothing to draw (and no log axis without data)
     import matplotlib
 
     matplotlib.use("Agg")
