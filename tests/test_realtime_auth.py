@@ -426,3 +426,43 @@ def test_key_file_modes_and_insecure_from_the_command_line(tmp_path, capsys, mon
     assert "$NPCS_KEY is set but ignored under --insecure" in err[0] and "expected HOST:PORT" in err[1]
     assert main([*base, "--insecure", "--cipher", "aead"]) == 2
     assert "cannot run --insecure" in capsys.readouterr().err
+
+
+def test_a_controller_given_the_session_answers_its_start_at_once():
+    """``npcs realtime`` and the testbed give the controller the run's fresh session: the
+    plant's first state packets (echoing no epoch yet) are answered without a hello, and the
+    first control packet greets the plant. No extra round trip at the start of a run."""
+    plant = PlantGuard(KEY, session=9)
+    ctrl = ControllerGuard(KEY, session=9)
+    ctrl.open(plant.seal(_state(0)))
+    assert ctrl.adopted and ctrl.session == 9
+    first = ctrl.seal(_control(0))
+    ctrl.open(plant.seal(_state(1)))  # still echoing nothing: answered too
+    plant.open(first)  # the greeting: the plant now echoes the controller's epoch
+    assert plant.echo == ctrl.epoch
+    ctrl.open(plant.seal(_state(2)))
+    with pytest.raises(WireError, match="epoch"):  # a late echo-0 packet, once confirmed
+        ctrl.open(PlantGuard(KEY, session=9).seal(_state(3)))
+
+
+def test_replayed_start_packets_cannot_hold_a_restarted_controller():
+    """A controller restarted with the same --session, fed the session's recorded first
+    packets (echoing no epoch), must still take the real plant, which echoes the old epoch."""
+    plant = PlantGuard(KEY, session=9)
+    early = [plant.seal(_state(k)) for k in range(3)]
+    old = ControllerGuard(KEY, session=9)
+    for d in early:
+        old.open(d)
+    plant.open(old.seal(_control(2)))
+    for k in range(3, 50):
+        old.open(plant.seal(_state(k)), t=0.008 * k)
+    new = ControllerGuard(KEY, session=9)
+    new.open(early[0], t=1.0)  # the replay is taken as the session's start
+    with pytest.raises(Handshake) as hs:
+        new.open(plant.seal(_state(50)), t=1.01)  # the real plant, greeted before: a hello
+    plant.open(new.hello(hs.value.session, hs.value.tick, t=1.01))
+    new.open(plant.seal(_state(51)), t=1.02)
+    assert new.adopted and plant.echo == new.epoch
+    with pytest.raises(WireError, match="epoch"):
+        new.open(early[1], t=1.03)  # no second start from a replay
+    plant.open(new.seal(_control(51)))

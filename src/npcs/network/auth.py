@@ -599,18 +599,50 @@ class PlantGuard(PacketGuard):
         h = self._peek(datagram)
         if h.session != self.session:
             raise self.reject("session")
-        if h.type == CONTROL and (self.echo == 0 or h.epoch != self.echo):
-            raise self.reject("epoch")
+        greeting = False
+        if h.type == CONTROL and h.epoch != self.echo:
+            # before any controller, a control packet answering a recent state greets the
+            # plant as a hello would (a controller given this session skips the hello)
+            if self.echo != 0 or h.epoch == 0:
+                raise self.reject("epoch")
+            greeting = True
         pkt = self._open(datagram, h)
         if isinstance(pkt, HelloPacket):
             self._hello(h, pkt)
             return h, pkt
         assert isinstance(pkt, ControlPacket)
-        window = self._windows[self.echo]
+        if greeting:
+            reason = self._fresh(pkt.answer_tick)
+            if reason is not None:
+                raise self.reject(reason)
+            window = self._new_window()
+        else:
+            window = self._windows[self.echo]
         self._window_check(window, h, pkt, t, check)
+        if greeting:
+            self._take_epoch(h.epoch, pkt.answer_tick, window)
         window.commit(h.seq, t)
         self.accepted += 1
         return h, pkt
+
+    def _fresh(self, answer: int) -> str | None:
+        """Why a greeting answering state ``answer`` may not move the echo, or None."""
+        if answer > self.last_tick:
+            return "future"
+        if answer <= self._hello_answer or answer < self.last_tick - self.window_size:
+            return "too_old"
+        return None
+
+    def _take_epoch(self, epoch: int, answer: int, window: ReplayWindow | None = None) -> None:
+        self.echo = epoch
+        self._hello_answer = answer
+        if epoch in self._windows:
+            self._windows.move_to_end(epoch)
+        else:
+            self._windows[epoch] = window if window is not None else self._new_window()
+            if len(self._windows) > self._KEEP_EPOCHS:
+                self._windows.popitem(last=False)
+        self.epochs_adopted += 1
 
     def _hello(self, h: Header, pkt: HelloPacket) -> None:
         if pkt.answer_tick > self.last_tick:
@@ -618,21 +650,10 @@ class PlantGuard(PacketGuard):
         if h.epoch == self.echo:
             self.hellos += 1  # the controller greets until it sees its epoch echoed
             return
-        if (
-            h.epoch == 0
-            or pkt.answer_tick <= self._hello_answer
-            or pkt.answer_tick < self.last_tick - self.window_size
-        ):
-            raise self.reject("too_old")
-        self.echo = h.epoch
-        self._hello_answer = pkt.answer_tick
-        if h.epoch in self._windows:
-            self._windows.move_to_end(h.epoch)
-        else:
-            self._windows[h.epoch] = self._new_window()
-            if len(self._windows) > self._KEEP_EPOCHS:
-                self._windows.popitem(last=False)
-        self.epochs_adopted += 1
+        reason = "too_old" if h.epoch == 0 else self._fresh(pkt.answer_tick)
+        if reason is not None:
+            raise self.reject(reason)
+        self._take_epoch(h.epoch, pkt.answer_tick)
         self.hellos += 1
 
 
@@ -678,6 +699,8 @@ class ControllerGuard(PacketGuard):
         self._hello_at: OrderedDict[int, float] = OrderedDict()
         self.adopted = False
         """True right after :meth:`open` took up a new session (the node starts afresh)."""
+        self._unconfirmed = False
+        self._greeted = False
 
     def may_adopt(self, session: int, t: float | None) -> bool:
         """Whether a handshake with ``session`` may take it up now."""
@@ -721,14 +744,29 @@ class ControllerGuard(PacketGuard):
         self.adopted = False
         h = self._peek(datagram)
         current = self.session is not None and h.session == self.session and h.epoch == self.epoch
-        if not current and not self.may_adopt(h.session, t):
+        # the session this controller was given, at its very start (no controller greeted
+        # it yet): answered at once, no hello; its echo then confirms the epoch
+        start = (
+            not self._greeted
+            and h.session == self.fixed
+            and h.epoch == 0
+            and (self.session is None or (self._unconfirmed and h.session == self.session))
+        )
+        # while unconfirmed, a state packet echoing another epoch may show that this session
+        # was greeted before (a restarted controller); it is looked at, once authentic
+        foreign = self._unconfirmed and h.session == self.session and h.epoch not in (0, self.epoch)
+        if not current and not start and not foreign and not self.may_adopt(h.session, t):
             raise self.reject("epoch" if h.session == self.session else "session")
         pkt = self._open(datagram, h)
         assert isinstance(pkt, StatePacket)
-        if current:
+        if foreign:
+            self._greeted = True  # no start without a hello from now on
+        if current or (start and self.session is not None):
             self._window_check(self.window, h, pkt, t, check)
             self.window.commit(h.seq, t)
-        elif h.epoch == self._pending:
+            if current:
+                self._unconfirmed = False
+        elif h.epoch == self._pending or start:
             window = self._new_window()
             self._window_check(window, h, pkt, t, check)
             window.commit(h.seq, t)
@@ -739,6 +777,7 @@ class ControllerGuard(PacketGuard):
             self._hello_at.clear()
             self.sessions_adopted += 1
             self.adopted = True
+            self._unconfirmed = start
         else:
             raise Handshake(h.session, pkt.tick)
         if t is not None:

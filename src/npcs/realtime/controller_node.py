@@ -45,8 +45,9 @@ COUNT_SLOTS = (
     "sessions",
     "old_states",
     "horizon_overruns",
+    "unanswered_states",
+    "nonfinite_plans",
     "hellos",
-    "nonfinite_out",
     "kernel_drops",
     *REJECT_REASONS,
 )
@@ -245,17 +246,11 @@ class ControllerNode:
             self._newest_tick, self._t_newest = sp.tick, t_recv
         unit = self.unit
         n_rtt = len(unit.rtt_samples)
-        overruns = unit.horizon_overruns
+        before = (unit.horizon_overruns, unit.old_states, unit.unanswered_states, unit.nonfinite_plans)
         cp = unit.on_state(sp)
         seq = -1.0
         nbytes = 0
-        if cp is not None and not np.isfinite(cp.values).all():
-            # a keyed peer's extreme values drove the numerics out of range: start afresh
-            # rather than answer with (or ever plan from) non-finite inputs
-            self.log.add("nonfinite_out")
-            self.unit = self._new_unit()
-            cp = None
-        elif cp is not None:
+        if cp is not None:  # finite (the unit keeps a non-finite plan to itself), within the codec's bound
             np.clip(cp.values, -MAX_VALUE, MAX_VALUE, out=cp.values)  # what the codec takes in
             out = guard.seal(cp)
             seq = float(guard.next_seq - 1)
@@ -264,11 +259,16 @@ class ControllerNode:
                 nbytes = len(out)
             except OSError:
                 nbytes = -len(out)
-        else:
-            self.log.add("old_states")
         t_done = now()
-        if unit.horizon_overruns != overruns:
-            self.log.add("horizon_overruns")
+        after = (unit.horizon_overruns, unit.old_states, unit.unanswered_states, unit.nonfinite_plans)
+        for name, b, a in zip(
+            ("horizon_overruns", "old_states", "unanswered_states", "nonfinite_plans"),
+            before,
+            after,
+            strict=True,
+        ):
+            if a != b:
+                self.log.add(name, a - b)
         rtt_sample = float(unit.rtt_samples[-1]) if len(unit.rtt_samples) != n_rtt else -1.0
         self.log.append(
             (
@@ -374,9 +374,10 @@ def controller_summary(rows: FloatArray, counts: dict[str, int]) -> dict[str, An
         "sessions": counts.get("sessions", 0),
         "old_states": counts.get("old_states", 0),
         "horizon_overruns": counts.get("horizon_overruns", 0),
+        "unanswered_states": counts.get("unanswered_states", 0),
+        "nonfinite_plans": counts.get("nonfinite_plans", 0),
         "log_overflow": counts.get("overflow", 0),
         "hellos_sent": counts.get("hellos", 0),
-        "nonfinite_out": counts.get("nonfinite_out", 0),
         "kernel_drops": counts.get("kernel_drops", 0),
         "packets_rejected": {r: counts.get(r, 0) for r in REJECT_REASONS},
     }
