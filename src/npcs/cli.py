@@ -143,6 +143,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f": {err.filename}" if getattr(err, "filename", None) else ""
         print(f"npcs {args.command}: error: {err.strerror or err}{where}", file=sys.stderr)
         return 2
+    except MemoryError:
+        print(
+            f"npcs {args.command}: error: not enough memory for this run (shorten sim.duration_s)",
+            file=sys.stderr,
+        )
+        return 2
     except KeyboardInterrupt:
         print(f"npcs {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import (
     BaseModel,
@@ -46,6 +46,11 @@ __all__ = [
     "config_to_toml",
 ]
 
+MAX_TICKS = 2**31
+"""Longest run [ticks]: about 200 days at T = 8 ms; far beyond it a run is a typo."""
+MAX_TRACE_BYTES = 256 * 2**20
+"""Largest delay trace file read [bytes] (read whole into memory)."""
+
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -56,8 +61,26 @@ class ConfigError(ValueError):
     """A configuration that cannot be used; the message is one line naming the key."""
 
 
+def _takes_bool(annotation: Any) -> bool:
+    """Whether a field's type admits a boolean (bool, or a union or tuple with one)."""
+    if annotation is bool:
+        return True
+    return any(_takes_bool(a) for a in get_args(annotation))
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_numbers(cls, v: Any, info: ValidationInfo) -> Any:
+        """true/false where a number is meant (pydantic would read them as 1/0)."""
+        items = v if isinstance(v, (list, tuple)) else (v,)
+        name = info.field_name
+        if name is not None and any(isinstance(x, bool) for x in items):  # noqa: SIM102 - cheap test first
+            if not _takes_bool(cls.model_fields[name].annotation):
+                raise ValueError("expected a number, not a boolean")
+        return v
 
 
 class SimConfig(_Model):
@@ -70,6 +93,15 @@ class SimConfig(_Model):
     engine: Literal["auto", "compiled", "objects"] = "auto"
     """Offline engine: 'compiled' (the axis plant, fast), 'objects' (every plant; the
     reference the compiled one is tested against), 'auto' picks compiled where it applies."""
+
+    @model_validator(mode="after")
+    def _ticks_bounded(self) -> SimConfig:
+        ticks = self.duration_s / self.time_step_s
+        if not ticks <= MAX_TICKS:
+            raise ValueError(
+                f"duration_s / time_step_s = {ticks:.3g} ticks; at most {MAX_TICKS} (2^31) ticks in a run"
+            )
+        return self
 
 
 Vector3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
@@ -246,6 +278,12 @@ class DelayConfig(_Model):
                 raise ValueError("kind 'trace' needs a path")
             if not Path(self.path).is_file():
                 raise ValueError(f"trace file not found: {self.path}")
+            size = Path(self.path).stat().st_size
+            if size > MAX_TRACE_BYTES:
+                raise ValueError(
+                    f"trace file {self.path} is {size / 2**20:.0f} MiB; at most {MAX_TRACE_BYTES // 2**20} MiB "
+                    "(resample it)"
+                )
         return self
 
 
@@ -407,18 +445,46 @@ def _format_error(err: ValidationError, prefix: str = "") -> str:
     inp = e.get("input")
     shown = ""
     if e["type"] not in ("extra_forbidden", "missing") and not isinstance(inp, dict):
-        shown = f" (got {inp!r})"
+        shown = f" (got {_clip(repr(inp))})"
     more = len(err.errors()) - 1
     tail = f"; and {more} more problem{'s' if more > 1 else ''}" if more else ""
     return f"{key}: {msg}{shown}{tail}"
 
 
+def _clip(text: str, limit: int = 120) -> str:
+    """A value as shown in a one-line message: cut, with its length, when long."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def build_config(data: dict[str, Any]) -> Config:
     """Validate a nested dict into a :class:`Config`; raise :class:`ConfigError` on any problem."""
     try:
-        return Config.model_validate(data)
+        cfg = Config.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_error(err)) from None
+    _check_lqr(cfg.controller)
+    return cfg
+
+
+def _check_lqr(ctl: ControllerConfig) -> None:
+    """The controller's weights must give a finite LQR gain (the Riccati solver fails or
+    overflows on extreme ones, e.g. q = 1e308 or r = 5e-324)."""
+    import warnings
+
+    import numpy as np
+
+    from .control.lqr import axis_lqr_gain
+
+    try:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore")  # the solver's own overflow warnings: the message says it
+            gain = axis_lqr_gain(ctl.q, ctl.r)
+    except (np.linalg.LinAlgError, ValueError, ZeroDivisionError, OverflowError):
+        gain = None
+    if gain is None or not np.isfinite(gain).all():
+        raise ConfigError(
+            f"controller.q = {list(ctl.q)}, controller.r = {ctl.r:g}: the LQR has no finite solution for these weights"
+        )
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -435,6 +501,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:
+        raise ConfigError(f"--set {_clip(text)}: nested too deeply") from None
     if raw == "null":
         value = None
     return parts, value
@@ -469,6 +537,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             data = tomllib.loads(p.read_text(encoding="utf-8"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
             raise ConfigError(f"{p}: not valid TOML: {err}") from None
+        except RecursionError:
+            raise ConfigError(f"{p}: not valid TOML: nested too deeply") from None
         base = p.parent
         for ch in ("forward", "feedback"):
             d = data.get("network", {}).get(ch, {}).get("delay", {})
