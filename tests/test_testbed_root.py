@@ -16,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -358,3 +359,140 @@ def test_short_testbed_run() -> None:
         assert m[f"cross_{direction}_bps"] > 0.3 * 5e6
     assert m["testbed"]["cross"]["offered_bps"] == pytest.approx(5e6)
     assert m["testbed"]["emulator_priority"].startswith("SCHED_FIFO" if can_fifo() else "")
+
+
+def _wait_for_role(name: str, role: str, p: subprocess.Popen, timeout_s: float = 90.0) -> None:
+    state = STATE_ROOT / name / "state.json"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            roles = [r["role"] for r in json.loads(state.read_text())["processes"]]
+        except (OSError, ValueError):
+            roles = []
+        if role in roles:
+            return
+        assert p.poll() is None, p.communicate()
+        time.sleep(0.1)
+    pytest.fail(f"the run did not start its {role}")
+
+
+def _run_cmd(name: str, *extra: str) -> list[str]:
+    cmd = [sys.executable, "-m", "npcs", "testbed", "run", "--name", name, "--quiet", "--no-offline"]
+    return [*cmd, "--probe-rate", "0", *extra]
+
+
+@needs_cross
+def test_a_killed_run_leaves_nothing_running_and_the_next_run_is_clean() -> None:
+    """Before: after a SIGKILL of ``npcs testbed run`` the emulator and the cross traffic
+    lived on, its /tmp directory stayed, and the next run measured 15.8 of 10 Mbit/s of
+    cross traffic (the old flows still sending) and exited 0."""
+    name = f"{PREFIX}k"
+    tmp_before = set(Path(tempfile.gettempdir()).glob("npcs-testbed-run-*"))
+    p = subprocess.Popen(
+        _run_cmd(name, "--duration", "30", "--cross-load", "0.4", "--warmup", "1"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        _wait_for_role(name, "plant", p)
+        time.sleep(1.5)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and _live_processes(name):
+            time.sleep(0.1)
+        assert _live_processes(name) == []  # nodes, emulator, D-ITG, iperf3: all died with it
+        assert set(Path(tempfile.gettempdir()).glob("npcs-testbed-run-*")) == tmp_before
+        r = subprocess.run(
+            _run_cmd(name, "--duration", "4", "--set", "sim.eval_start_s=1", "--json", "--cross-load", "0.4",
+                     "--warmup", "1"),
+            capture_output=True, text=True, timeout=180,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        m = json.loads(r.stdout)
+        offered = m["testbed"]["cross"]["offered_bps"]
+        for direction in ("forward", "feedback"):
+            assert m[f"cross_{direction}_bps"] <= 1.1 * offered  # only this run's flows
+        assert m["testbed"]["cross"]["iperf3"] is not None
+    finally:
+        if p.poll() is None:
+            p.kill()
+        Testbed(name).down()
+    assert _leftovers(name) == []
+
+
+def _live_processes(name: str) -> list[str]:
+    """Processes of a testbed's run: those naming it, and the cross-traffic tools."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if (
+            state != "Z"
+            and "pytest" not in cmd
+            and (name + "-" in cmd or cmd.split(" ")[0].endswith(("ITGSend", "ITGRecv", "iperf3")))
+        ):
+            out.append(cmd[:80])
+    return out
+
+
+def test_a_run_stops_what_an_earlier_run_left_and_refuses_a_busy_testbed() -> None:
+    name = f"{PREFIX}s"
+    tb = Testbed(name)
+    tb.up(load_config(None, ["testbed.cross.load=0"]))
+    left = subprocess.Popen(["sleep", "300"], start_new_session=True)  # stands for a flow of a killed run
+    try:
+        from npcs.testbed.procs import ProcRecord, start_time
+
+        tb.record(ProcRecord(left.pid, start_time(left.pid) or -1, "iperf3-client-E"))
+        (tb.state_dir / "run-stale").mkdir()
+        r = subprocess.run(_run_cmd(name, "--duration", "2", "--set", "sim.eval_start_s=1", "--keep-up",
+                                    "--set", "testbed.cross.load=0"), capture_output=True, text=True, timeout=180)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        assert "stopped 1 processes an earlier run left (iperf3-client-E)" in r.stderr
+        assert left.wait(timeout=5) is not None and not (tb.state_dir / "run-stale").exists()
+        owner = subprocess.Popen(["sleep", "300"], start_new_session=True)  # another run, alive
+        try:
+            with tb._locked_state() as st:
+                st["run"] = ProcRecord(owner.pid, start_time(owner.pid) or -1, "run").to_json()
+            r = subprocess.run(_run_cmd(name, "--duration", "2", "--set", "sim.eval_start_s=1"),
+                               capture_output=True, text=True, timeout=60)  # fmt: skip
+            assert r.returncode == 2 and r.stderr.count("\n") == 1 and "in use by another run" in r.stderr
+            assert tb.is_up()  # refused before anything was touched
+        finally:
+            owner.kill()
+            owner.wait()
+    finally:
+        if left.poll() is None:
+            left.kill()
+        tb.down()
+    assert _leftovers(name) == []
+
+
+def test_sigint_stops_a_run_started_with_sigint_ignored() -> None:
+    """Started from a shell that ignores SIGINT (a background job, nohup), Ctrl-C's signal
+    used to do nothing; the run installs its own handler."""
+    name = f"{PREFIX}i"
+    p = subprocess.Popen(
+        _run_cmd(name, "--duration", "30", "--set", "testbed.cross.load=0"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    try:
+        _wait_for_role(name, "plant", p)
+        time.sleep(0.5)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            Testbed(name).down()
+    assert p.returncode == 130, err
+    assert _leftovers(name) == []

@@ -275,7 +275,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     from ..network.auth import new_session_id
     from .clock import now
     from .plant_node import PlantNode
-    from .process import SupervisorLink, install_stop_handlers
+    from .process import SupervisorLink, die_with_parent, install_stop_handlers
     from .report import assemble
     from .udp import format_address, open_socket, resolve
 
@@ -287,6 +287,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
     if sock.family != family:
         raise UsageError("--listen and --controller must be the same address family")
     stop = install_stop_handlers(supervised=args.supervised)
+    if args.supervised:
+        die_with_parent()  # a backstop: the supervisor's end of file on stdin stops us first
     node = PlantNode(cfg, sock=sock, controller=dest, key=key, session=session, cipher=args.cipher)
     node.warm_up()
     node.plant.connect()  # a real robot connects now, not in tick 0
@@ -355,7 +357,7 @@ def _wait_start(link: Any, sock: Any, stop: Any) -> float | None:
 
 def cmd_controller(args: argparse.Namespace) -> int:
     from .controller_node import ControllerNode
-    from .process import SupervisorLink, install_stop_handlers
+    from .process import SupervisorLink, die_with_parent, install_stop_handlers
     from .udp import format_address, open_socket
 
     cfg = _config(args)
@@ -363,6 +365,8 @@ def cmd_controller(args: argparse.Namespace) -> int:
     session = _session(args.session)
     sock = open_socket(args.listen)
     stop = install_stop_handlers(supervised=args.supervised)
+    if args.supervised:
+        die_with_parent()
     node = ControllerNode(cfg, sock=sock, key=key, session=session, log_dir=args.raw, cipher=args.cipher)
     node.warm_up()
     _priority(cfg, "controller")
@@ -421,7 +425,11 @@ def cmd_realtime(args: argparse.Namespace) -> int:
         on_start=None if args.quiet else _announce,
     )
     # SIGTERM and SIGHUP stop the run like Ctrl-C: children stopped, partial result kept
-    previous = {s: signal.signal(s, signal.default_int_handler) for s in (signal.SIGTERM, signal.SIGHUP)}
+    # (SIGINT too, explicitly: started with SIGINT ignored, Ctrl-C would do nothing)
+    previous = {
+        s: signal.signal(s, signal.default_int_handler)
+        for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    }
     try:
         result = run.run()
     finally:

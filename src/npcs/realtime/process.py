@@ -31,6 +31,7 @@ __all__ = [
     "tighten_timer_slack",
     "exit_with_parent",
     "die_with_parent",
+    "pdeathsig_setter",
 ]
 
 
@@ -206,24 +207,39 @@ def exit_with_parent(parent: int, *, every_s: float = 0.5, code: int = 3) -> Non
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def die_with_parent(sig: int = signal.SIGTERM) -> bool:
-    """Ask the kernel to send ``sig`` to this process when its parent dies (PR_SET_PDEATHSIG).
-
-    A backstop for processes that also stop on their own (end of file on a pipe from the
-    parent): the signal comes even after a SIGKILL of the parent. Call it in the child
-    right after it starts; if the parent is already gone by then (re-parented to init), the
-    signal is sent at once. False where unavailable.
-    """
+def pdeathsig_setter(sig: int = signal.SIGTERM) -> Any:
+    """A callable that asks the kernel to send ``sig`` to the calling process when its
+    parent dies (PR_SET_PDEATHSIG); libc is loaded now, so the callable does nothing but the
+    system call (safe as a ``preexec_fn`` between fork and exec). None where unavailable."""
     import ctypes
     import ctypes.util
 
     pr_set_pdeathsig = 1
-    parent = os.getppid()
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        ok = int(libc.prctl(pr_set_pdeathsig, ctypes.c_ulong(sig), 0, 0, 0)) == 0
+        prctl = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).prctl
     except (OSError, AttributeError):
+        return None
+    arg = ctypes.c_ulong(sig)
+    zero = ctypes.c_ulong(0)
+
+    def set_it() -> None:
+        prctl(pr_set_pdeathsig, arg, zero, zero, zero)
+
+    return set_it
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> bool:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (PR_SET_PDEATHSIG).
+
+    A backstop for processes that also stop on their own (end of file on a pipe from the
+    parent): the signal comes even after a SIGKILL of the parent. If the parent is already
+    gone (re-parented to init), the signal is sent at once. False where unavailable.
+    """
+    parent = os.getppid()
+    setter = pdeathsig_setter(sig)
+    if setter is None:
         return False
-    if ok and parent == 1:
+    setter()
+    if parent == 1:
         os.kill(os.getpid(), sig)
-    return ok
+    return True

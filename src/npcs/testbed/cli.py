@@ -81,12 +81,13 @@ def _add_name(p: argparse.ArgumentParser) -> None:
 
 @contextlib.contextmanager
 def _stop_signals() -> Iterator[None]:
-    """SIGTERM and SIGHUP raise KeyboardInterrupt, so cleanup runs as for Ctrl-C."""
+    """SIGINT, SIGTERM and SIGHUP raise KeyboardInterrupt, so cleanup runs as for Ctrl-C (an
+    explicit SIGINT handler: a process started with SIGINT ignored would otherwise ignore it)."""
 
     def handler(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
 
-    old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGHUP)}
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         yield
     finally:

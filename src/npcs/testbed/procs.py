@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from ..realtime.process import pdeathsig_setter
+
 __all__ = ["ProcRecord", "start_time", "is_alive", "spawn", "terminate"]
 
 
@@ -66,11 +68,14 @@ def spawn(
     netns: str | None = None,
     log: Path | None = None,
     env: dict[str, str] | None = None,
+    die_with_parent: bool = False,
 ) -> tuple[subprocess.Popen[bytes], ProcRecord]:
     """Start ``argv`` (inside ``netns`` when given) in its own session.
 
     Its stdout and stderr go to ``log`` (else nowhere). ``ip netns exec`` replaces itself with
     the command, so the PID returned is the command's, and its process group is its own.
+    With ``die_with_parent`` the kernel sends it SIGTERM when this process dies, however it
+    dies (PR_SET_PDEATHSIG, kept across ``exec``): a backstop behind the orderly stop.
     """
     cmd = ["ip", "netns", "exec", netns, *argv] if netns else list(argv)
     out = open(log, "ab") if log is not None else subprocess.DEVNULL  # noqa: SIM115
@@ -82,6 +87,7 @@ def spawn(
             stderr=subprocess.STDOUT,
             start_new_session=True,
             env=env,
+            preexec_fn=pdeathsig_setter(signal.SIGTERM) if die_with_parent else None,
         )
     finally:
         if log is not None and not isinstance(out, int):

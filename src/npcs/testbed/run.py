@@ -10,16 +10,19 @@ The order of a run:
    starts its counters afresh), start the delay probes, and start the plant;
 5. when the plant has run its ticks, stop the controller, read the emulator's counters,
    stop the probes and the cross traffic, and merge everything into one result;
-6. remove every process it started, and the testbed too if it brought it up.
+6. remove every process it started, its working directory, and the testbed too if it
+   brought it up.
 
-Step 6 happens however the run ends: normally, by an error, or by Ctrl-C.
+Step 6 happens however the run ends: normally, by an error, or by Ctrl-C. After a SIGKILL,
+the processes it started die with it (the kernel signals them, PR_SET_PDEATHSIG), its
+working directory lives under the testbed's state directory (``down`` removes it), and the
+next run removes what is left of it first; a run refuses a testbed another live run uses.
 """
 
 from __future__ import annotations
 
 import json
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -158,16 +161,22 @@ def run_testbed_result(
     check_available()
     cfg = with_overrides(cfg, cross_load=cross_load, duration_s=duration_s)
     tb = Testbed(name)
+    tb.check_free()  # another live run: refused before anything is touched
     brought_up = False
     if tb.is_up():
         tb.client().request({"cmd": "configure", "config": config_to_dict(cfg)})
     else:
-        tb.up(cfg)
+        tb.up(cfg, tied=not keep_up)  # a half-dead one is taken down first
         brought_up = True
-    tmp = None
+    own_dir, stale = tb.claim_run()
+    if stale:
+        roles = ", ".join(sorted({r.role for r in stale}))
+        print(
+            f"npcs testbed: warning: {tb.name}: stopped {len(stale)} processes an earlier run left ({roles})",
+            file=sys.stderr,
+        )
     if workdir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="npcs-testbed-run-")
-        workdir = Path(tmp.name)
+        workdir = own_dir
     nodes = NodePair(tb, cfg, workdir)
     cross = CrossTraffic(
         tb, cfg.testbed, duration_s=warmup_s + cfg.sim.duration_s + 0.5, log_dir=workdir / "cross"
@@ -225,10 +234,9 @@ def run_testbed_result(
             if probe_proc is not None:
                 tb.stop([probe_proc[1]], grace_s=1.0)
         finally:
+            tb.release_run(own_dir)
             if brought_up and not keep_up:
                 tb.down()
-            if tmp is not None:
-                tmp.cleanup()
 
 
 def run_testbed(

@@ -27,6 +27,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -38,6 +39,7 @@ from .linux import check_available, in_netns, netns_list, netns_pids, run_ip
 from .procs import ProcRecord, is_alive, spawn, start_time, terminate
 
 __all__ = [
+    "TestbedBusy",
     "NODES",
     "HOSTS",
     "ROUTERS",
@@ -58,6 +60,12 @@ TUN_ADDR = {"C": "10.70.0.1", "D": "10.70.0.2"}
 STATE_ROOT = Path("/run/npcs-testbed")
 DEFAULT_NAME = "npcs-tb"
 _NAME_RE = re.compile(r"^npcs-[a-z0-9][a-z0-9-]{0,15}$")
+
+
+class TestbedBusy(OSError):
+    """Another live ``npcs testbed run`` is using this testbed; the message is one line."""
+
+    __test__ = False
 
 
 def host_addr(node: str) -> str:
@@ -206,20 +214,66 @@ class Testbed:
 
     # ------------------------------------------------------------------ up / down
 
-    def up(self, cfg: Config) -> None:
+    def up(self, cfg: Config, *, tied: bool = False) -> None:
         """Create the namespaces, links and routes, and start the link emulator with ``cfg``.
 
         On any failure everything created so far is removed before the error propagates.
+        With ``tied`` the emulator dies with this process (a testbed brought up for one run).
         """
         check_available()
         if self.existing_namespaces() or self.processes():
             self.down()
         try:
             self._create_topology()
-            self.start_emulator(cfg)
+            self.start_emulator(cfg, tied=tied)
         except BaseException:
             self.down()
             raise
+
+    # ------------------------------------------------------------------ runs
+
+    def check_free(self) -> None:
+        """Refuse (:class:`TestbedBusy`) while another live run owns this testbed."""
+        owner = self._read_state().get("run") if self.state_file.exists() else None
+        if owner is None:
+            return
+        rec = ProcRecord.from_json(owner)
+        if rec.pid != os.getpid() and is_alive(rec):
+            raise TestbedBusy(f"testbed {self.name} is in use by another run (pid {rec.pid})")
+
+    def claim_run(self) -> tuple[Path, list[ProcRecord]]:
+        """Own the testbed for one run: what an earlier run left (its nodes, cross traffic,
+        probes, working directory: a run killed with SIGKILL) is removed first.
+
+        Returns
+        -------
+        workdir : Path
+            The run's own directory under the state directory (so ``down`` removes it too).
+        stale : list of ProcRecord
+            The earlier run's processes that were still alive and are now stopped.
+        """
+        self.check_free()
+        me = os.getpid()
+        with self._locked_state() as st:
+            st["run"] = ProcRecord(me, start_time(me) or -1, "run").to_json()
+            leftovers = [ProcRecord.from_json(p) for p in st["processes"] if p.get("role") != "emulator"]
+        stale = terminate(leftovers, popen=self._popen)
+        self.forget(leftovers)
+        for d in self.state_dir.glob("run-*"):
+            shutil.rmtree(d, ignore_errors=True)
+        workdir = Path(tempfile.mkdtemp(prefix="run-", dir=self.state_dir))
+        return workdir, stale
+
+    def release_run(self, workdir: Path | None = None) -> None:
+        """Give the testbed up after a run (and remove its working directory)."""
+        if workdir is not None:
+            shutil.rmtree(workdir, ignore_errors=True)
+        if not self.state_file.exists():
+            return
+        with self._locked_state() as st:
+            owner = st.get("run")
+            if owner is not None and int(owner.get("pid", -1)) == os.getpid():
+                del st["run"]
 
     def _create_topology(self) -> None:
         for node in NODES:
@@ -256,8 +310,9 @@ class Testbed:
                 if hr == peer:
                     run_ip(["route", "add", f"10.70.{octet}.0/24", "dev", TUN_NAME], netns=r)
 
-    def start_emulator(self, cfg: Config, *, timeout_s: float = 10.0) -> ProcRecord:
-        """Start the link emulator on C's and D's ``tun0`` and wait until it answers."""
+    def start_emulator(self, cfg: Config, *, timeout_s: float = 10.0, tied: bool = False) -> ProcRecord:
+        """Start the link emulator on C's and D's ``tun0`` and wait until it answers (with
+        ``tied``, it dies with this process)."""
         for r in self.processes():
             if r.role == "emulator":
                 terminate([r], popen=self._popen)
@@ -280,7 +335,7 @@ class Testbed:
             str(conf),
         ]
         log = self.state_dir / "emulator.log"
-        p, rec = spawn(argv, role="emulator", log=log)
+        p, rec = spawn(argv, role="emulator", log=log, die_with_parent=tied)
         self._popen[p.pid] = p
         self.record(rec)
         deadline = time.monotonic() + timeout_s
@@ -299,8 +354,9 @@ class Testbed:
     def spawn(
         self, node: str, argv: Sequence[str], *, role: str, log: Path | None = None
     ) -> tuple[subprocess.Popen[bytes], ProcRecord]:
-        """Start ``argv`` in ``node``'s namespace; it is recorded, so :meth:`down` ends it."""
-        p, rec = spawn(argv, role=role, netns=self.ns(node), log=log)
+        """Start ``argv`` in ``node``'s namespace; it is recorded, so :meth:`down` ends it, and it
+        dies with this process."""
+        p, rec = spawn(argv, role=role, netns=self.ns(node), log=log, die_with_parent=True)
         self._popen[p.pid] = p
         self.record(rec)
         return p, rec
