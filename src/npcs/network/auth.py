@@ -393,44 +393,47 @@ class _Aead:
 
     def __init__(self, key: bytes) -> None:
         try:
+            from cryptography.exceptions import InvalidTag
             from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
         except ImportError as err:  # pragma: no cover - depends on the environment
-            raise AuthError(
-                "the aead cipher needs the cryptography package: pip install 'npcs[aead]'"
-            ) from err
+            raise AuthError("the aead cipher needs the cryptography package: pip install 'npcs[aead]'") from err
         self._cls = ChaCha20Poly1305
+        self._invalid = InvalidTag
         self.key = key
-        self._keys: OrderedDict[bytes, Any] = OrderedDict()
+        self._keys: OrderedDict[tuple[bool, int, int], Any] = OrderedDict()
 
     def _aead(self, header: Header) -> Any:
-        if header.type == STATE:
-            label = b"npcs-v3 state" + header.session.to_bytes(8, "big")
-        else:
-            label = b"npcs-v3 control" + header.session.to_bytes(8, "big") + header.epoch.to_bytes(8, "big")
-        a = self._keys.get(label)
+        state = header.type == STATE
+        slot = (state, header.session, 0 if state else header.epoch)
+        a = self._keys.get(slot)
         if a is None:
+            if state:
+                label = b"npcs-v3 state" + header.session.to_bytes(8, "big")
+            else:
+                label = b"npcs-v3 control" + header.session.to_bytes(8, "big") + header.epoch.to_bytes(8, "big")
             a = self._cls(hmac.digest(self.key, label, "sha256"))
-            self._keys[label] = a
+            self._keys[slot] = a
             if len(self._keys) > self._CACHE:
                 self._keys.popitem(last=False)
         return a
 
     def seal(self, data: bytes, header: Header) -> bytes:
-        nonce = b"\0\0\0\0" + header.seq.to_bytes(8, "big")
+        nonce = _NONCE_PAD + header.seq.to_bytes(8, "big")
         head = data[:HEADER_SIZE]
         return head + self._aead(header).encrypt(nonce, data[HEADER_SIZE:], head)
 
     def open(self, datagram: Any, header: Header) -> bytes | None:
         """Header and decrypted payload; None when the tag is wrong."""
-        from cryptography.exceptions import InvalidTag
-
-        nonce = b"\0\0\0\0" + header.seq.to_bytes(8, "big")
+        nonce = _NONCE_PAD + header.seq.to_bytes(8, "big")
         head = bytes(datagram[:HEADER_SIZE])
         try:
             body = self._aead(header).decrypt(nonce, bytes(datagram[HEADER_SIZE:]), head)
-        except InvalidTag:
+        except self._invalid:
             return None
         return head + body
+
+
+_NONCE_PAD = bytes(4)
 
 
 def _protection(key: bytes | None, cipher: str) -> _Clear | _Hmac | _Aead:
