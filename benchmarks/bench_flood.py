@@ -49,6 +49,9 @@ def flood(ports: list[int], templates: list[bytes], rate: float, duration: float
     end = time.monotonic() + duration
     sent = 0
     seq = 1 << 62
+    from npcs.network.wire import HEADER_SIZE
+
+    off = HEADER_SIZE - 8  # the sequence number ends the header
     bufs = [bytearray(t) for t in templates]
     for b in bufs:
         b[-1] ^= 0x5A  # never the right tag
@@ -65,7 +68,7 @@ def flood(ports: list[int], templates: list[bytes], rate: float, duration: float
             j = (sent + i) % len(dests)
             b = bufs[j % len(bufs)]
             seq += 1
-            b[24:32] = seq.to_bytes(8, "big")  # a fresh number: the window cannot refuse it first
+            b[off : off + 8] = seq.to_bytes(8, "big")  # a fresh number: the window cannot refuse it first
             try:  # noqa: SIM105 - the hot loop: a try costs less than a context manager
                 sock.sendto(b, dests[j])
             except OSError:
@@ -75,16 +78,18 @@ def flood(ports: list[int], templates: list[bytes], rate: float, duration: float
 
 
 def run_once(cfg: Any, *, target: str | None, rate: float, cipher: str) -> dict[str, Any]:
-    from npcs.network.wire import CONTROL, STATE, peek, tag_size
+    from npcs.network.wire import CONTROL, HEADER_SIZE, STATE
     from npcs.realtime import LoopbackRun
 
     templates: dict[int, bytes] = {}
-    tag = tag_size(3 if cipher == "aead" else 2)
 
     def tap(direction: str, data: bytes, _t: float) -> None:
-        h = peek(data, tag=tag)
-        if h.type in (STATE, CONTROL) and (h.type == CONTROL or h.epoch):
-            templates[h.type] = data
+        # the header in clear, read as anyone on the path can (also an older protocol's, for
+        # a baseline: then it has no epoch field)
+        kind = data[3]
+        epoch = int.from_bytes(data[16:24], "big") if HEADER_SIZE == 32 else 1
+        if kind in (STATE, CONTROL) and (kind == CONTROL or epoch):
+            templates[kind] = data
 
     proc: dict[str, Any] = {}
 
@@ -108,7 +113,8 @@ def run_once(cfg: Any, *, target: str | None, rate: float, cipher: str) -> dict[
             [sys.executable, __file__, "--flooder", arg], stdout=subprocess.PIPE, text=True
         )
 
-    run = LoopbackRun(cfg, tap=tap, cipher=cipher, schedule=[(1.0, start)])
+    kw = {"cipher": cipher} if cipher != "hmac" else {}
+    run = LoopbackRun(cfg, tap=tap, schedule=[(1.0, start)], **kw)
     t0 = time.process_time()
     result = run.run()
     cpu = time.process_time() - t0
@@ -129,7 +135,7 @@ def run_once(cfg: Any, *, target: str | None, rate: float, cipher: str) -> dict[
         "lateness_p99_ms": (m["tick_lateness_p99_s"] or 0) * 1e3,
         "rejected_plant": sum(m["packets_rejected"]["plant"].values()),
         "rejected_controller": sum(m["packets_rejected"]["controller"].values()),
-        "kernel_drops": m.get("kernel_drops"),
+        "kernel_drops": m.get("kernel_drops") or {},
         "watchdog_trips": m["watchdog_trips"],
         "supervisor_cpu_s": cpu,
         "load": _loadavg(),

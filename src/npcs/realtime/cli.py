@@ -47,7 +47,7 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--session",
         metavar="HEX",
-        help="accept only this session id (default: adopt the first authenticated one)",
+        help="accept only this session id (default: take up the first one proven live by the handshake)",
     )
     p.add_argument("--json", action="store_true", help="print the statistics as JSON on exit")
     p.add_argument("--raw", type=Path, help=argparse.SUPPRESS)

@@ -199,7 +199,7 @@ class ControllerNode:
             return "axes"
         if pkt.tick >= self.tick_limit:
             return "range"
-        if self._newest_tick >= 0 and not self.guard.adopted:
+        if self._newest_tick >= 0 and header.session == self._session_id:  # a new session starts anywhere
             ahead = self.guard.window_size + 2.0 * (self._t_now - self._t_newest) / self.dt
             if pkt.tick - self._newest_tick > ahead:
                 return "too_new"
