@@ -7,8 +7,11 @@ with independent phases, and no loss.
 
 from __future__ import annotations
 
+import difflib
 import json
 import tomllib
+import types
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
 
@@ -83,6 +86,25 @@ class _Model(BaseModel):
         return v
 
 
+class _KeyError(ValueError):
+    """A model-level check that blames one of the model's own keys (``field``)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def _unused_keys(model: BaseModel, used: set[str], what: str, hint: str = "") -> None:
+    """Refuse a key that differs from its default but that ``what`` does not use: it would be
+    accepted and change nothing."""
+    for name, info in type(model).model_fields.items():
+        if name in used:
+            continue
+        value = getattr(model, name)
+        if value != info.default:
+            raise _KeyError(name, f"set to {value!r}, but {what} does not use it{hint}")
+
+
 class SimConfig(_Model):
     duration_s: PositiveFloat = 60.0
     time_step_s: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = 0.008
@@ -109,8 +131,24 @@ Vector6 = tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat,
 _TWO_PI = 6.283185307179586
 
 
+URModelName = Literal["ur3", "ur5", "ur10", "ur3e", "ur5e", "ur10e", "ur16e"]
+
+_UR_MODEL_DEFAULTS = {
+    # URConfig key: the model's data (npcs.ur_models) it defaults to
+    "workspace_lower_m": "workspace_lower",
+    "workspace_upper_m": "workspace_upper",
+    "reach_m": "reach_limit",
+    "joint_speed_rad_s": "joint_speed",
+    "tcp_speed_mps": "tcp_speed",
+}
+
+
 class URConfig(_Model):
-    """The UR5 arm (``plant.kind`` 'ur5' in MuJoCo, 'ur5_rtde' a real robot through ur_rtde).
+    """The UR arm (``plant.kind`` 'ur5' in MuJoCo, 'ur5_rtde' a real robot through ur_rtde).
+
+    ``model`` picks the arm (UR's published DH parameters, masses and limits, from the
+    package's data file); the workspace, reach, joint speeds and TCP speed default to that
+    model's, and what is given may not exceed its data sheet.
 
     The on-site servo integrates the commanded Cartesian acceleration into a commanded TCP
     velocity, tracks it through the inverse of the arm's Jacobian with computed torque, and
@@ -119,6 +157,8 @@ class URConfig(_Model):
     exceeds a speed limit, is refused and counted, and the arm brakes instead.
     """
 
+    model: URModelName = "ur5"
+    """The arm: 'ur3', 'ur5', 'ur10' (CB3 series), 'ur3e', 'ur5e', 'ur10e', 'ur16e' (e-Series)."""
     substeps: Annotated[int, Field(ge=1, le=64)] = 4
     """MuJoCo steps per plant tick; the servo runs at every step (4: 2 ms at T = 8 ms)."""
     velocity_gain_per_s: PositiveFloat = 40.0
@@ -130,17 +170,18 @@ class URConfig(_Model):
     armature_kgm2: NonNegFloat = 0.05
     """Reflected rotor inertia per joint [kg m^2] (modelled)."""
     payload_kg: NonNegFloat = 0.0
-    """Mass at the flange [kg] (modelled)."""
+    """Mass at the flange [kg] (modelled); at most the model's rated payload."""
     workspace_lower_m: Vector3 = (-0.70, -0.40, 0.10)
-    """Lower corner of the TCP box, base frame [m]."""
+    """Lower corner of the TCP box, base frame [m] (default: the model's)."""
     workspace_upper_m: Vector3 = (-0.20, 0.20, 0.65)
-    """Upper corner of the TCP box, base frame [m]."""
+    """Upper corner of the TCP box, base frame [m] (default: the model's)."""
     reach_m: PositiveFloat = 0.80
-    """Largest TCP distance from the shoulder joint [m] (the UR5 reaches 0.85 m)."""
+    """Largest TCP distance from the shoulder joint [m] (default: the model's; the UR5 reaches 0.85 m)."""
     joint_lower_rad: Vector6 = (-_TWO_PI,) * 6
     joint_upper_rad: Vector6 = (_TWO_PI,) * 6
-    joint_speed_rad_s: PositiveFloat = 3.141592653589793
-    """Joint speed limit [rad/s] (UR5: 180 deg/s)."""
+    joint_speed_rad_s: Vector6 = (3.141592653589793,) * 6
+    """Joint speed limits [rad/s], one number for all or one per joint (default: the model's
+    data sheet; UR5: 180 deg/s)."""
     tcp_speed_mps: PositiveFloat = 0.5
     """TCP speed limit [m/s]."""
     brake_decel_mps2: PositiveFloat = 2.0
@@ -158,12 +199,39 @@ class URConfig(_Model):
     """Joint angles the start configuration is solved from (picks the IK branch) [rad]."""
     host: str | None = None
     """'ur5_rtde': the robot's address."""
+    calibration: Path | None = None
+    """'ur5_rtde': the robot's kinematics YAML from ur_calibration; the adapter's Jacobian then
+    uses the measured kinematics instead of the nominal DH table (centimetres off a real arm)."""
     watchdog_hz: PositiveFloat = 25.0
     """'ur5_rtde': the RTDE watchdog stops the robot when no kick came for 1/watchdog_hz."""
-    rtde_frequency_hz: PositiveFloat = 125.0
-    """'ur5_rtde': RTDE rate (CB3: 125 Hz)."""
+    rtde_frequency_hz: PositiveFloat | None = None
+    """'ur5_rtde': RTDE rate; None: 1 / sim.time_step_s. CB3 controllers run at most 125 Hz,
+    e-Series at most 500 Hz (sim.time_step_s = 0.002)."""
     start_tolerance_m: PositiveFloat = 0.005
     """'ur5_rtde': the robot must stand this close to the start point before a run."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _model_defaults(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        from .ur_models import ur_model_data
+
+        name = data.get("model", "ur5")
+        if not isinstance(name, str) or name not in typing.get_args(URModelName):
+            return data  # the field's own check names it
+        model = ur_model_data(name)
+        out = dict(data)
+        for key, attr in _UR_MODEL_DEFAULTS.items():
+            if key not in out:
+                out[key] = getattr(model, attr)
+        for key in ("joint_lower_rad", "joint_upper_rad"):
+            if key not in out:
+                out[key] = (model.joint_range[key == "joint_upper_rad"],) * 6
+        speed = out.get("joint_speed_rad_s")
+        if isinstance(speed, (int, float)) and not isinstance(speed, bool):
+            out["joint_speed_rad_s"] = (speed,) * 6
+        return out
 
     @model_validator(mode="after")
     def _ordered(self) -> URConfig:
@@ -173,6 +241,37 @@ class URConfig(_Model):
         ):
             if any(a >= b for a, b in zip(lo, hi, strict=True)):
                 raise ValueError(f"{name} lower bounds must be below the upper bounds")
+        from .ur_models import ur_model_data
+
+        model = ur_model_data(self.model)
+        if any(v <= 0 for v in self.joint_speed_rad_s):
+            raise _KeyError("joint_speed_rad_s", f"must be positive (got {self.joint_speed_rad_s})")
+        fast = [
+            i
+            for i, (v, m) in enumerate(zip(self.joint_speed_rad_s, model.joint_speed, strict=True))
+            if v > m + 1e-12
+        ]
+        if fast:
+            i = fast[0]
+            raise _KeyError(
+                "joint_speed_rad_s",
+                f"joint {i + 1} at {self.joint_speed_rad_s[i]:g} rad/s exceeds the {self.model}'s {model.joint_speed[i]:.4g} rad/s",
+            )
+        if self.payload_kg > model.payload:
+            raise _KeyError(
+                "payload_kg", f"{self.payload_kg:g} kg exceeds the {self.model}'s rated {model.payload:g} kg"
+            )
+        if self.reach_m > model.reach:
+            raise _KeyError(
+                "reach_m", f"{self.reach_m:g} m exceeds the {self.model}'s reach of {model.reach:g} m"
+            )
+        if self.rtde_frequency_hz is not None and self.rtde_frequency_hz > model.rtde_hz:
+            raise _KeyError(
+                "rtde_frequency_hz",
+                f"{self.rtde_frequency_hz:g} Hz exceeds the {self.model}'s {model.series} controller ({model.rtde_hz:g} Hz)",
+            )
+        if self.calibration is not None and not Path(self.calibration).is_file():
+            raise _KeyError("calibration", f"file not found: {self.calibration}")
         return self
 
 
@@ -295,6 +394,15 @@ class LossConfig(_Model):
     """Gilbert-Elliott: mean number of packets in a loss burst (the bad state's mean stay)."""
     seed: Annotated[int, Field(ge=0, lt=2**63)] | None = None
 
+    @model_validator(mode="after")
+    def _keys_of_kind(self) -> LossConfig:
+        used = {"none": {"kind"}, "bernoulli": {"kind", "rate", "seed"}}.get(
+            self.kind, {"kind", "rate", "mean_burst", "seed"}
+        )
+        hint = "; set the loss kind as well (bernoulli or gilbert)" if self.kind == "none" else ""
+        _unused_keys(self, used, f"loss kind {self.kind!r}", hint)
+        return self
+
 
 class ChannelConfig(_Model):
     delay: DelayConfig = DelayConfig()
@@ -410,6 +518,24 @@ class Config(_Model):
     realtime: RealtimeConfig = RealtimeConfig()
     testbed: TestbedConfig = TestbedConfig()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _path_of_the_arm(cls, data: Any) -> Any:
+        """On an arm, the reference's centre and amplitude default to the model's (in front of
+        it, inside its workspace)."""
+        plant = data.get("plant") if isinstance(data, dict) else None
+        if not isinstance(plant, dict) or plant.get("kind") not in ("ur5", "ur5_rtde"):
+            return data
+        ur = plant.get("ur")
+        name = ur.get("model") if isinstance(ur, dict) else None
+        ref = data.get("reference", {})
+        from .ur_models import UR_MODEL_NAMES, ur_model_data
+
+        if name not in UR_MODEL_NAMES or not isinstance(ref, dict):
+            return data
+        model = ur_model_data(name)
+        return {**data, "reference": {"centre_m": model.centre, "amplitude_m": model.amplitude, **ref}}
+
     @field_validator("sim")
     @classmethod
     def _eval_inside(cls, v: SimConfig) -> SimConfig:
@@ -433,22 +559,95 @@ class Config(_Model):
 # --------------------------------------------------------------------------- loading
 
 
-def _format_error(err: ValidationError, prefix: str = "") -> str:
+def _submodel(annotation: Any) -> type[BaseModel] | None:
+    """The pydantic model a field holds (through ``X | None``), or None for a plain value."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        for arg in typing.get_args(annotation):
+            found = _submodel(arg)
+            if found is not None:
+                return found
+    return None
+
+
+def _model_at(root: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:
+    model: type[BaseModel] | None = root
+    for part in loc:
+        if model is None or not isinstance(part, str) or part not in model.model_fields:
+            return None
+        model = _submodel(model.model_fields[part].annotation)
+    return model
+
+
+def _all_keys(model: type[BaseModel], prefix: str = "") -> list[str]:
+    out: list[str] = []
+    for name, info in model.model_fields.items():
+        out.append(prefix + name)
+        sub = _submodel(info.annotation)
+        if sub is not None:
+            out.extend(_all_keys(sub, f"{prefix}{name}."))
+    return out
+
+
+def did_you_mean(loc: tuple[Any, ...], root: type[BaseModel] | None = None) -> str | None:
+    """The known key closest to the unknown key ``loc`` (dotted, in full), or None.
+
+    A close name in the same section first (``controller.delay_margn``), else a key of that
+    name anywhere (``sim.delay_margin`` -> ``controller.delay_margin``).
+    """
+    root = Config if root is None else root
+    name = str(loc[-1])
+    parent = _model_at(root, loc[:-1])
+    prefix = "".join(f"{p}." for p in loc[:-1])
+    if parent is not None:
+        close = difflib.get_close_matches(name, list(parent.model_fields), n=1, cutoff=0.6)
+        if close:
+            return prefix + close[0]
+    everywhere = _all_keys(root)
+    by_leaf: dict[str, list[str]] = {}
+    for key in everywhere:
+        by_leaf.setdefault(key.rsplit(".", 1)[-1], []).append(key)
+    close = difflib.get_close_matches(name, list(by_leaf), n=1, cutoff=0.75)
+    if close:
+        return min(by_leaf[close[0]], key=lambda k: (k.count("."), k))
+    return None
+
+
+def _format_error(
+    err: ValidationError, prefix: str = "", *, root: type[BaseModel] | None = None, source: Any = None
+) -> str:
+    """One line for the first problem: the dotted key, what is wrong, the value given.
+
+    ``source(loc)`` may name where the key came from (a TOML file); it is put first.
+    """
     e = err.errors()[0]
-    loc = ".".join(str(p) for p in e["loc"])
-    key = f"{prefix}{loc}" if loc else prefix.rstrip(".") or "config"
+    loc = tuple(e["loc"])
     msg = e["msg"]
-    if e["type"] == "extra_forbidden":
-        msg = "unknown key"
-    if msg.startswith("Value error, "):
-        msg = msg[len("Value error, ") :]
     inp = e.get("input")
+    blamed = (e.get("ctx") or {}).get("error")
+    if isinstance(blamed, _KeyError):
+        loc = (*loc, blamed.field)
+        msg = str(blamed)
+    elif msg.startswith("Value error, "):
+        msg = msg[len("Value error, ") :]
+    dotted = ".".join(str(p) for p in loc)
+    key = f"{prefix}{dotted}" if dotted else prefix.rstrip(".") or "config"
+    where = source(loc) if source is not None else None
+    if e["type"] == "extra_forbidden":
+        kind = "key"
+        if isinstance(inp, dict):
+            kind = "table" if where else "section"
+        msg = f"unknown {kind}"
+        guess = did_you_mean(loc, root)
+        if guess is not None:
+            msg += f" (did you mean {prefix}{guess}?)"
     shown = ""
     if e["type"] not in ("extra_forbidden", "missing") and not isinstance(inp, dict):
         shown = f" (got {_clip(repr(inp))})"
     more = len(err.errors()) - 1
     tail = f"; and {more} more problem{'s' if more > 1 else ''}" if more else ""
-    return f"{key}: {msg}{shown}{tail}"
+    return f"{where + ': ' if where else ''}{key}: {msg}{shown}{tail}"
 
 
 def _clip(text: str, limit: int = 120) -> str:
@@ -456,12 +655,12 @@ def _clip(text: str, limit: int = 120) -> str:
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
-def build_config(data: dict[str, Any]) -> Config:
+def build_config(data: dict[str, Any], *, source: Any = None) -> Config:
     """Validate a nested dict into a :class:`Config`; raise :class:`ConfigError` on any problem."""
     try:
         cfg = Config.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_error(err)) from None
+        raise ConfigError(_format_error(err, source=source)) from None
     _check_lqr(cfg.controller)
     return cfg
 
@@ -550,9 +749,31 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             d = data.get("testbed", {}).get(ch, {}).get("delay", {})
             if isinstance(d, dict) and isinstance(d.get("path"), str) and not Path(d["path"]).is_absolute():
                 d["path"] = str(base / d["path"])
+        ur = data.get("plant", {}).get("ur", {})
+        cal = ur.get("calibration") if isinstance(ur, dict) else None
+        if isinstance(cal, str) and not Path(cal).is_absolute():
+            ur["calibration"] = str(base / cal)
+    from_file = json.loads(json.dumps(data, default=str))
+    set_keys = [parse_override(o)[0] for o in overrides or []]
+
+    def source(loc: tuple[Any, ...]) -> str | None:
+        """The file, when the blamed key is in it and no --set replaced it."""
+        if path is None or not loc:
+            return None
+        for keys in set_keys:
+            n = min(len(keys), len(loc))
+            if list(loc[:n]) == keys[:n]:
+                return None
+        node: Any = from_file
+        for part in loc:
+            if not isinstance(node, dict) or part not in node:
+                return None
+            node = node[part]
+        return str(path)
+
     if overrides:
         data = apply_overrides(data, overrides)
-    return build_config(data)
+    return build_config(data, source=source)
 
 
 def config_to_dict(cfg: Config) -> dict[str, Any]:

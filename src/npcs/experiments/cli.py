@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ..cli import ensure_out_dir
 from ..config import ConfigError, load_config, parse_override
 
 __all__ = ["register"]
@@ -103,6 +104,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             RT_QUICK if args.quick else RT_FULL, config_path=args.config, overrides=args.overrides
         )
     out: Path = args.out
+    ensure_out_dir(out)
     form = "quick" if args.quick else "full"
     describe = f"npcs reproduce ({form}, {scale.seeds} seeds" + (", real time)" if rt_specs else ")")
     store = _open_store(out, args, "reproduce", [*specs, *rt_specs], describe)
@@ -149,7 +151,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     claims, _ = build_report(out, command=command, meta=meta, base=base_cfg)
     print(_summary_line(summary, store, specs), file=sys.stderr)
     _print_claims(claims)
-    print(f"report: {out / 'report.html'}  ({out / 'report.md'}, figures, {out / 'results.parquet'})")
+    _print_report_paths(out)
     return 1 if summary.failed or store.failed(specs) else 0
 
 
@@ -217,16 +219,18 @@ def _run_realtime(specs: list[Any], store: Any, *, progress: bool | None) -> Any
             tb.down()
 
 
-def _print_claims(claims: list[Any], evidence_width: int = 100) -> None:
-    width = max(len(c.key) for c in claims)
-    vwidth = max(len(c.verdict) for c in claims)
+def _print_claims(claims: list[Any], width: int = 110) -> None:
+    import textwrap
+
+    key_width = max(len(c.key) for c in claims)
+    verdict_width = max(len(c.verdict) for c in claims)
     for c in claims:
-        ev = (
-            c.evidence
-            if len(c.evidence) <= evidence_width
-            else c.evidence[: evidence_width - 1].rstrip() + "…"
-        )
-        print(f"  {c.key:<{width}}  {c.verdict:<{vwidth}}  {ev}")
+        evidence = textwrap.shorten(c.evidence, width, placeholder=" …")
+        print(f"  {c.key:<{key_width}}  {c.verdict:<{verdict_width}}  {evidence}")
+
+
+def _print_report_paths(out: Path) -> None:
+    print(f"report: {out / 'report.html'}  ({out / 'report.md'}, figures, {out / 'results.parquet'})")
 
 
 def _parse_grid(items: list[str]) -> list[tuple[str, list[Any]]]:
@@ -294,6 +298,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             }
             specs.append(RunSpec("sweep", ",".join(keys), value, seed, cfg, columns=cols))
     out: Path = args.out
+    ensure_out_dir(out)
     describe = f"a sweep of {', '.join(keys)} with {args.seeds} seeds ({len(specs)} runs)"
     store = _open_store(out, args, "sweep", specs, describe)
     print(
@@ -311,6 +316,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     table = sweep_report(out)
     print(_summary_line(summary, store, specs), file=sys.stderr)
     print(table)
+    _print_report_paths(out)
     return 1 if summary.failed or store.failed(specs) else 0
 
 
@@ -326,11 +332,13 @@ def cmd_plot(args: argparse.Namespace) -> int:
         from ..report.sweep import sweep_report
 
         print(sweep_report(out))
+        _print_report_paths(out)
     else:
         shown = {k: str(v) for k, v in meta.items() if k in ("form", "seeds", "runs")}
         claims, drawn = build_report(out, command=meta.get("command"), meta=shown)
         _print_claims(claims)
-        print(f"redrew {len(drawn)} figures and {out / 'report.html'}")
+        print(f"redrew {len(drawn)} figures")
+        _print_report_paths(out)
     return 0
 
 

@@ -396,7 +396,9 @@ class _Aead:
             from cryptography.exceptions import InvalidTag
             from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
         except ImportError as err:  # pragma: no cover - depends on the environment
-            raise AuthError("the aead cipher needs the cryptography package: pip install 'npcs[aead]'") from err
+            raise AuthError(
+                "the aead cipher needs the cryptography package: pip install 'npcs[aead]'"
+            ) from err
         self._cls = ChaCha20Poly1305
         self._invalid = InvalidTag
         self.key = key
@@ -410,7 +412,9 @@ class _Aead:
             if state:
                 label = b"npcs-v3 state" + header.session.to_bytes(8, "big")
             else:
-                label = b"npcs-v3 control" + header.session.to_bytes(8, "big") + header.epoch.to_bytes(8, "big")
+                label = (
+                    b"npcs-v3 control" + header.session.to_bytes(8, "big") + header.epoch.to_bytes(8, "big")
+                )
             a = self._cls(hmac.digest(self.key, label, "sha256"))
             self._keys[slot] = a
             if len(self._keys) > self._CACHE:
