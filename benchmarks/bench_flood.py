@@ -147,8 +147,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("config", nargs="?", type=Path)
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--rate", type=float, default=50_000.0, help="flood datagrams per second")
-    ap.add_argument("--targets", default="plant,controller,both")
-    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument(
+        "--targets",
+        default="none,plant,controller,both",
+        help="where the flood goes; 'none' is a second clean run: the ratio's noise floor",
+    )
+    ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--cipher", choices=("hmac", "aead"), default="hmac")
     ap.add_argument(
         "--priority", type=int, default=0, help="realtime.priority of the nodes (0: normal scheduling)"
@@ -172,9 +176,10 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     for _ in range(args.repeat):
         clean = run_once(cfg, target=None, rate=0, cipher=args.cipher)
+        clean["target"] = "baseline"
         rows.append(clean)
         for target in args.targets.split(","):
-            r = run_once(cfg, target=target, rate=args.rate, cipher=args.cipher)
+            r = run_once(cfg, target=None if target == "none" else target, rate=args.rate, cipher=args.cipher)
             r["rss_ratio"] = r["rss"] / clean["rss"]
             rows.append(r)
     if args.json:
@@ -197,18 +202,26 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['lateness_p99_ms']:>13.3f}{ratio:>11.2f}{r['rejected_plant']:>11}{r['rejected_controller']:>10}"
             f"{str(kd.get('plant')) + '/' + str(kd.get('controller')):>18}{r['watchdog_trips']:>6}  {r['load']}"
         )
-        if r["target"] != "none":
-            ok &= r["missed_fraction"] <= TARGETS["missed_ticks_fraction"] and ratio <= TARGETS["rss_ratio"]
-    flooded = [r for r in rows if r["target"] != "none"]
-    if flooded:
-        ratios = np.array([r["rss_ratio"] for r in flooded])
-        missed = np.array([r["missed_fraction"] for r in flooded])
-        print(
-            f"RSS ratio median {np.median(ratios):.2f} (range {ratios.min():.2f}-{ratios.max():.2f}), "
-            f"missed median {100 * np.median(missed):.2f} % (max {100 * missed.max():.2f} %); targets: "
-            f"missed <= {100 * TARGETS['missed_ticks_fraction']:.1f} %, RSS ratio <= {TARGETS['rss_ratio']}"
-            f" -> {'met' if ok else 'NOT met'}"
+    print("per target over the repeats (RSS ratio against the same repeat's baseline run):")
+    for target in dict.fromkeys(r["target"] for r in rows if r["target"] != "baseline"):
+        sel = [r for r in rows if r["target"] == target]
+        ratios = np.array([r["rss_ratio"] for r in sel])
+        missed = np.array([r["missed_fraction"] for r in sel])
+        met = bool(
+            np.median(missed) <= TARGETS["missed_ticks_fraction"]
+            and np.median(ratios) <= TARGETS["rss_ratio"]
         )
+        if target != "none":
+            ok &= met
+        print(
+            f"  {target:<11} RSS ratio median {np.median(ratios):.2f} (range {ratios.min():.2f}-{ratios.max():.2f}),"
+            f" missed median {100 * np.median(missed):.2f} % (max {100 * missed.max():.2f} %)"
+            + ("  (no flood: the noise floor)" if target == "none" else f"  {'met' if met else 'NOT met'}")
+        )
+    print(
+        f"targets: missed <= {100 * TARGETS['missed_ticks_fraction']:.1f} %, RSS ratio <= {TARGETS['rss_ratio']}"
+        f" (medians) -> {'met' if ok else 'NOT met'}"
+    )
     return 0
 
 

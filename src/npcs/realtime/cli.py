@@ -273,14 +273,14 @@ def cmd_plant(args: argparse.Namespace) -> int:
     from .plant_node import PlantNode
     from .process import SupervisorLink, die_with_parent, install_stop_handlers
     from .report import assemble
-    from .udp import format_address, open_socket, resolve
+    from .udp import NODE_RECV_BUFFER, format_address, open_socket, resolve
 
     cfg = _config(args)
     key = _key(args)
     ensure_out_dir(args.out)
     session = _session(args.session) or new_session_id()
     family, dest = resolve(args.controller, option="--controller")
-    sock = open_socket(args.listen)
+    sock = open_socket(args.listen, recv_buffer=NODE_RECV_BUFFER)
     if sock.family != family:
         raise UsageError("--listen and --controller must be the same address family")
     stop = install_stop_handlers(supervised=args.supervised)
@@ -355,12 +355,12 @@ def _wait_start(link: Any, sock: Any, stop: Any) -> float | None:
 def cmd_controller(args: argparse.Namespace) -> int:
     from .controller_node import ControllerNode
     from .process import SupervisorLink, die_with_parent, install_stop_handlers
-    from .udp import format_address, open_socket
+    from .udp import NODE_RECV_BUFFER, format_address, open_socket
 
     cfg = _config(args)
     key = _key(args)
     session = _session(args.session)
-    sock = open_socket(args.listen)
+    sock = open_socket(args.listen, recv_buffer=NODE_RECV_BUFFER)
     stop = install_stop_handlers(supervised=args.supervised)
     if args.supervised:
         die_with_parent()

@@ -23,6 +23,11 @@ Address = tuple[Any, ...]
 
 MAX_DATAGRAM = 65535
 RECV_BUFFER = 1 << 20
+"""The relay's receive buffer [bytes] (it forwards what it holds at due times)."""
+NODE_RECV_BUFFER = 1 << 17
+"""The nodes' receive buffer [bytes]: an honest peer sends one datagram a tick, and under a
+flood a short queue keeps a valid packet's wait behind it short (the kernel drops the rest,
+counted); with 1 MB a flood at the controller added tens of ms to the feedback delay."""
 
 
 def parse_address(text: str, *, option: str) -> tuple[str, int]:
@@ -52,12 +57,12 @@ def resolve(text: str, *, option: str) -> tuple[int, Address]:
     return int(family), tuple(addr)
 
 
-def open_socket(listen: str, *, option: str = "--listen") -> socket.socket:
+def open_socket(listen: str, *, option: str = "--listen", recv_buffer: int = RECV_BUFFER) -> socket.socket:
     """A non-blocking UDP socket bound to ``listen`` (port 0 picks a free one)."""
     family, addr = resolve(listen, option=option)
     sock = socket.socket(family, socket.SOCK_DGRAM)
     try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, recv_buffer)
         sock.bind(addr)
     except OSError as err:
         sock.close()
