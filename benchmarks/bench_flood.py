@@ -11,8 +11,9 @@ of the same config and seed measured in the same invocation:
 
 Usage::
 
-    python benchmarks/bench_flood.py                       # 20 s, 50,000 datagrams/s, 3 targets
-    python benchmarks/bench_flood.py --duration 10 --rate 20000 --targets plant --repeat 3
+    python benchmarks/bench_flood.py                 # 20 s runs, 50,000 datagrams/s, 3 repeats
+    python benchmarks/bench_flood.py --priority 50   # the nodes at SCHED_FIFO
+    python benchmarks/bench_flood.py --duration 10 --rate 20000 --targets none,plant --repeat 1
 
 Figures depend on what else the machine runs (the flood, the two nodes and the relay share
 its cores): the load average is printed with each run.
