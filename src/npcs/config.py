@@ -8,6 +8,7 @@ with independent phases, and no loss.
 from __future__ import annotations
 
 import difflib
+import functools
 import json
 import tomllib
 import types
@@ -742,6 +743,15 @@ def build_config(data: dict[str, Any], *, source: Any = None) -> Config:
 def _check_lqr(ctl: ControllerConfig) -> None:
     """The controller's weights must give a finite LQR gain (the Riccati solver fails or
     overflows on extreme ones, e.g. q = 1e308 or r = 5e-324)."""
+    if not _lqr_finite(tuple(ctl.q), ctl.r):
+        raise ConfigError(
+            f"controller.q = {list(ctl.q)}, controller.r = {ctl.r:g}: the LQR has no finite solution for these weights"
+        )
+
+
+@functools.lru_cache(maxsize=256)
+def _lqr_finite(q: tuple[float, ...], r: float) -> bool:
+    """Whether the weights give a finite gain (cached: a plan's configs share a few weights)."""
     import warnings
 
     import numpy as np
@@ -751,13 +761,10 @@ def _check_lqr(ctl: ControllerConfig) -> None:
     try:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore")  # the solver's own overflow warnings: the message says it
-            gain = axis_lqr_gain(ctl.q, ctl.r)
+            gain = axis_lqr_gain((q[0], q[1]), r)
     except (np.linalg.LinAlgError, ValueError, ZeroDivisionError, OverflowError):
-        gain = None
-    if gain is None or not np.isfinite(gain).all():
-        raise ConfigError(
-            f"controller.q = {list(ctl.q)}, controller.r = {ctl.r:g}: the LQR has no finite solution for these weights"
-        )
+        return False
+    return bool(np.isfinite(gain).all())
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
