@@ -14,6 +14,7 @@ import pytest
 
 from npcs.config import load_config
 from npcs.experiments.store import PlanConflict, ResultStore, RunSpec, validate_record
+from test_realtime_process import _group
 
 SHORT = ["--set", "sim.duration_s=2", "--set", "sim.eval_start_s=1", "--no-progress", "--jobs", "1"]
 
@@ -134,19 +135,7 @@ def test_claim_records_the_plan(tmp_path):
 
 
 def _alive(pgid: int) -> list[str]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2 :].split()
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            out.append(cmd)
-    return out
+    return [cmd for _, cmd in _group(pgid)]
 
 
 def test_pool_workers_end_with_a_killed_sweep(tmp_path):

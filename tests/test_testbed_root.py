@@ -311,20 +311,8 @@ def test_sigterm_during_run_removes_everything() -> None:
     cmd = [sys.executable, "-m", "npcs", "testbed", "run", "--name", name, "--duration", "30", "--quiet"]
     cmd += ["--set", "testbed.cross.load=0", "--probe-rate", "0", "--no-offline"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    state = STATE_ROOT / name / "state.json"
-    deadline = time.monotonic() + 60
     try:
-        while time.monotonic() < deadline:
-            try:
-                roles = [r["role"] for r in json.loads(state.read_text())["processes"]]
-            except (OSError, ValueError):
-                roles = []
-            if "plant" in roles:
-                break
-            assert p.poll() is None, p.communicate()
-            time.sleep(0.1)
-        else:
-            pytest.fail("the run did not start its nodes")
+        _wait_for_role(name, "plant", p, timeout_s=60)
         time.sleep(0.5)
         p.send_signal(signal.SIGTERM)
         _, err = p.communicate(timeout=30)
