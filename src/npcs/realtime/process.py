@@ -29,6 +29,9 @@ __all__ = [
     "raise_priority",
     "lower_priority",
     "tighten_timer_slack",
+    "exit_with_parent",
+    "die_with_parent",
+    "pdeathsig_setter",
 ]
 
 
@@ -177,3 +180,66 @@ def raise_priority(priority: int) -> str | None:
         reason = getattr(err, "strerror", None) or str(err)
         return f"realtime.priority {priority}: SCHED_FIFO refused ({reason}); running at normal priority"
     return None
+
+
+_WATCHED: set[int] = set()
+
+
+def exit_with_parent(parent: int, *, every_s: float = 0.5, code: int = 3) -> None:
+    """End this process within ``every_s`` once ``parent`` (its parent's pid) is gone.
+
+    A daemon thread polls the parent pid (the process is re-parented when its parent
+    dies, whatever way it died); for worker processes that a pool would otherwise keep
+    alive after a SIGKILL of the process that started them. Idempotent.
+    """
+    import threading
+    import time
+
+    if parent in _WATCHED or os.getpid() == parent:
+        return
+    _WATCHED.add(parent)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every_s)
+        os._exit(code)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def pdeathsig_setter(sig: int = signal.SIGTERM) -> Any:
+    """A callable that asks the kernel to send ``sig`` to the calling process when its
+    parent dies (PR_SET_PDEATHSIG); libc is loaded now, so the callable does nothing but the
+    system call (safe as a ``preexec_fn`` between fork and exec). None where unavailable."""
+    import ctypes
+    import ctypes.util
+
+    pr_set_pdeathsig = 1
+    try:
+        prctl = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    arg = ctypes.c_ulong(sig)
+    zero = ctypes.c_ulong(0)
+
+    def set_it() -> None:
+        prctl(pr_set_pdeathsig, arg, zero, zero, zero)
+
+    return set_it
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> bool:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (PR_SET_PDEATHSIG).
+
+    A backstop for processes that also stop on their own (end of file on a pipe from the
+    parent): the signal comes even after a SIGKILL of the parent. If the parent is already
+    gone (re-parented to init), the signal is sent at once. False where unavailable.
+    """
+    parent = os.getppid()
+    setter = pdeathsig_setter(sig)
+    if setter is None:
+        return False
+    setter()
+    if parent == 1:
+        os.kill(os.getpid(), sig)
+    return True

@@ -7,13 +7,27 @@ from typing import Any
 
 from ..cli import UsageError
 
-__all__ = ["Address", "parse_address", "resolve", "open_socket", "format_address", "drain", "MAX_DATAGRAM"]
+__all__ = [
+    "Address",
+    "parse_address",
+    "resolve",
+    "open_socket",
+    "format_address",
+    "drain",
+    "kernel_drops",
+    "MAX_DATAGRAM",
+]
 
 Address = tuple[Any, ...]
 """A socket address as ``socket`` uses it: ``(host, port)`` or ``(host, port, flow, scope)``."""
 
 MAX_DATAGRAM = 65535
 RECV_BUFFER = 1 << 20
+"""The relay's receive buffer [bytes] (it forwards what it holds at due times)."""
+NODE_RECV_BUFFER = 1 << 17
+"""The nodes' receive buffer [bytes]: an honest peer sends one datagram a tick, and under a
+flood a short queue keeps a valid packet's wait behind it short (the kernel drops the rest,
+counted); with 1 MB a flood at the controller added tens of ms to the feedback delay."""
 
 
 def parse_address(text: str, *, option: str) -> tuple[str, int]:
@@ -43,12 +57,12 @@ def resolve(text: str, *, option: str) -> tuple[int, Address]:
     return int(family), tuple(addr)
 
 
-def open_socket(listen: str, *, option: str = "--listen") -> socket.socket:
+def open_socket(listen: str, *, option: str = "--listen", recv_buffer: int = RECV_BUFFER) -> socket.socket:
     """A non-blocking UDP socket bound to ``listen`` (port 0 picks a free one)."""
     family, addr = resolve(listen, option=option)
     sock = socket.socket(family, socket.SOCK_DGRAM)
     try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, recv_buffer)
         sock.bind(addr)
     except OSError as err:
         sock.close()
@@ -74,3 +88,28 @@ def drain(sock: socket.socket, limit: int = 1 << 30) -> list[tuple[bytes, Addres
             continue
         out.append((data, addr))
     return out
+
+
+def kernel_drops(sock: socket.socket) -> int:
+    """Datagrams the kernel dropped for ``sock`` (its receive queue was full), -1 if unknown.
+
+    Read from the ``drops`` column of ``/proc/self/net/udp`` (or ``udp6``), matched by the
+    socket's inode: the drops a node never sees, so no receive path can count them.
+    """
+    import os
+
+    try:
+        inode = str(os.fstat(sock.fileno()).st_ino)
+    except OSError:
+        return -1
+    for name in ("udp", "udp6"):
+        try:
+            with open(f"/proc/self/net/{name}", encoding="ascii") as fh:
+                next(fh, None)
+                for line in fh:
+                    fields = line.split()
+                    if len(fields) >= 13 and fields[9] == inode:
+                        return int(fields[12])
+        except (OSError, ValueError):
+            continue
+    return -1
