@@ -14,7 +14,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from npcs.cli import _print_summary, main
+from npcs.cli import main
+from npcs.clikit import print_summary as _print_summary
 from npcs.config import ConfigError, config_to_toml, did_you_mean, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -264,7 +265,7 @@ def test_standalone_nodes_print_words(tmp_path: Path) -> None:
 
 
 def test_claims_summary_ends_at_a_word_with_an_ellipsis(capsys: pytest.CaptureFixture[str]) -> None:
-    from npcs.experiments.cli import _print_claims
+    from npcs.report.cli import _print_claims
 
     long = "RSS grows with delay " + "steadily and then steeply at the high end " * 5
     claims = [SimpleNamespace(key="delay", verdict="reproduced", evidence=long)]

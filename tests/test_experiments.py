@@ -298,8 +298,8 @@ def test_realtime_plan_is_the_papers() -> None:
 
 @pytest.mark.root(cross=True)
 def test_realtime_runs_go_through_the_store(tmp_path: Path) -> None:
-    from npcs.experiments.cli import _run_realtime
     from npcs.experiments.paper import RealtimeScale, realtime_plan
+    from npcs.report.cli import _run_realtime
     from npcs.testbed.topology import Testbed
 
     specs = realtime_plan(RealtimeScale(10.0, (0.05,), (), ()), overrides=["testbed.cross.load=0.1"])

@@ -11,177 +11,121 @@ import json
 import os
 import select
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
+from .clikit import Parser, add_config_args, ensure_out_dir, load_args_config, print_summary
 from .errors import UsageError
 
 __all__ = ["main", "UsageError", "ensure_out_dir"]
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", nargs="?", type=Path, help="TOML config file (defaults if omitted)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config key, e.g. --set controller.delay_margin=8 (repeatable)",
-    )
-
-
-def _load(args: argparse.Namespace) -> Any:
-    from .config import ConfigError, load_config
-
-    overrides = list(args.overrides)
-    duration = getattr(args, "duration", None)
-    if duration is not None:
-        overrides.append(f"sim.duration_s={duration!r}")
-    config = args.config
-    if config is not None and not config.exists():
-        try:
-            number = float(str(config))
-        except ValueError:
-            pass
-        else:  # `npcs simulate 10`: a duration meant, a config file read
-            raise ConfigError(
-                f"config file not found: {config} (for a {number:g} s run: --duration {config})"
-            )
-    return load_config(config, overrides)
-
-
-def ensure_out_dir(path: Path | None, option: str = "--out") -> None:
-    """Make the output directory now, so a run never ends unable to write what it computed."""
-    if path is None:
-        return
+def _positive_int(text: str) -> int:
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".npcs-write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as err:
-        raise UsageError(f"{option} {path}: cannot write there: {err.strerror or err}") from None
-
-
-def _count(delivered: Any, sent: Any) -> str:
-    """Packets in words: 'N/M delivered', or what one end alone knows."""
-    if delivered is None and sent is None:
-        return "not counted"
-    if delivered is None:
-        return f"{sent} sent (the receiver counts the deliveries)"
-    if sent is None:
-        return f"{delivered} received (the sender counts what it sent)"
-    return f"{delivered}/{sent} delivered"
-
-
-def _print_summary(metrics: Mapping[str, Any], stream: Any = None) -> None:
-    def f(v: Any, fmt: str) -> str:
-        return "n/a" if v is None else format(v, fmt)
-
-    three_d = (metrics.get("n_axes") or 1) > 1
-    state = ""
-    if metrics.get("unstable"):
-        state = f"   UNSTABLE ({metrics.get('unstable_reason')})"
-    lines = [
-        (
-            f"RSS, 3-D (t >= eval start) {f(metrics.get('rss'), '.4g')} m^2"
-            if three_d
-            else f"RSS (t >= eval start)      {f(metrics.get('rss'), '.4g')} m^2"
-        )
-        + state,
-        (
-            f"max 3-D distance to ideal  {f(metrics.get('max_abs_error_m'), '.4g')} m"
-            if three_d
-            else f"max |x1 - x1_ideal|        {f(metrics.get('max_abs_error_m'), '.4g')} m"
-        ),
-        f"RMS error to reference     {f(metrics.get('reference_rms_error_m'), '.4g')} m"
-        + (" (3-D)" if three_d else ""),
-        f"mean RTT                   {f(metrics.get('mean_rtt_s'), '.4f')} s",
-        f"state packets              {_count(metrics.get('state_packets_delivered'), metrics.get('state_packets_sent'))}",
-        f"control packets            {_count(metrics.get('control_packets_delivered'), metrics.get('control_packets_sent'))}",
-        f"controller bandwidth       {f(metrics.get('controller_bytes_per_s'), '.0f')} B/s",
-        f"simulated / wall time      {f(metrics.get('sim_time_s'), '.2f')} s / {f(metrics.get('wall_time_s'), '.3f')} s",
-    ]
-    print("\n".join(lines), file=stream or sys.stdout)
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .result import json_ready, write_run
     from .sim.offline import simulate
 
-    cfg = _load(args)
+    cfg = load_args_config(args)
     ensure_out_dir(args.out)
-    result = simulate(cfg)
+    # the trace goes straight to its file, chunk by chunk: memory does not grow with the run
+    trace_path = None if args.out is None else Path(args.out) / "trace.parquet"
+    result = simulate(cfg, trace=False, trace_path=trace_path, trace_every=args.trace_every)
     if args.out is not None:
-        write_run(result, args.out)
+        write_run(result, args.out, trace=False)
     if args.json:
         print(json.dumps(json_ready(result.metrics)))
     else:
-        _print_summary(result.metrics)
+        print_summary(result.metrics)
         if args.out is not None:
             print(f"wrote {args.out}/config.toml, metrics.json, trace.parquet")
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``npcs`` parser; with ``command``, only that sub-command's module is loaded."""
     from . import __version__
 
-    parser = _Parser(
+    parser = Parser(
         prog="npcs",
         description="Networked predictive control of robot arms: simulate, run in real time, reproduce the paper.",
     )
     parser.add_argument("--version", action="version", version=f"npcs {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
 
     p = sub.add_parser("simulate", help="run one offline discrete-event simulation")
-    _add_config_args(p)
+    add_config_args(p)
     p.add_argument("--duration", type=float, metavar="S", help="simulate this long (sets sim.duration_s)")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--out", type=Path, help="write config, metrics and the per-tick trace here")
+    p.add_argument(
+        "--trace-every",
+        type=_positive_int,
+        default=1,
+        metavar="N",
+        help="write one tick in N of the trace (default 1)",
+    )
     p.set_defaults(func=cmd_simulate)
 
-    for register in _extra_commands():
+    for register in _registers(command):
         register(sub)
     return parser
 
 
-def _extra_commands() -> list[Callable[[Any], None]]:
-    """Sub-commands registered by other modules (experiments, real time, testbed)."""
-    regs: list[Callable[[Any], None]] = []
+COMMANDS: dict[str, str] = {
+    "reproduce": "npcs.report.cli",
+    "sweep": "npcs.report.cli",
+    "plot": "npcs.report.cli",
+    "realtime": "npcs.realtime.cli",
+    "plant": "npcs.realtime.cli",
+    "controller": "npcs.realtime.cli",
+    "keygen": "npcs.realtime.cli",
+    "testbed": "npcs.testbed.cli",
+    "trace": "npcs.traces.cli",
+    "export": "npcs.export",
+}
+"""Every sub-command beside ``simulate`` and the module that defines it (``register(sub)``)."""
+
+
+def _registers(command: str | None) -> list[Callable[[Any], None]]:
+    """The ``register`` functions to call: only the named command's module when there is one
+    (so ``npcs simulate`` imports nothing else), every one for help or an unknown word."""
     import importlib
 
-    for mod in (
-        "npcs.experiments.cli",
-        "npcs.realtime.cli",
-        "npcs.testbed.cli",
-        "npcs.traces.cli",
-        "npcs.export",
-    ):
-        try:
-            m = importlib.import_module(mod)
-        except ModuleNotFoundError as err:
-            # the sub-package is not part of this installation: no such command
-            if err.name is not None and (mod == err.name or mod.startswith(err.name + ".")):
-                continue
-            raise
-        regs.append(m.register)
-    return regs
+    wanted = (
+        [COMMANDS[command]] if command in COMMANDS else ([] if command == "simulate" else COMMANDS.values())
+    )
+    out: list[Callable[[Any], None]] = []
+    for mod in dict.fromkeys(wanted):
+        out.append(importlib.import_module(mod).register)
+    return out
+
+
+def _command_word(argv: Sequence[str]) -> str | None:
+    """The sub-command named on the command line (the first word that is not an option)."""
+    for a in argv:
+        if not a.startswith("-"):
+            return a
+    return None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     from .config import ConfigError
     from .network.delay import TraceError
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    words = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_command_word(words))
+    args = parser.parse_args(words)
     try:
         code = int(args.func(args) or 0)
         sys.stdout.flush()

@@ -8,7 +8,6 @@ with independent phases, and no loss.
 from __future__ import annotations
 
 import difflib
-import functools
 import json
 import tomllib
 import types
@@ -395,7 +394,7 @@ class DelayConfig(_Model):
     def _from_netem(cls, data: Any) -> Any:
         if not isinstance(data, dict) or data.get("netem") is None:
             return data
-        from .network.netem import NetemError, parse_netem_delay
+        from .netem_syntax import NetemError, parse_netem_delay
 
         text = data["netem"]
         if not isinstance(text, str):
@@ -737,35 +736,7 @@ def build_config(data: dict[str, Any], *, source: Any = None) -> Config:
         cfg = Config.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_error(err, source=source)) from None
-    _check_lqr(cfg.controller)
     return cfg
-
-
-def _check_lqr(ctl: ControllerConfig) -> None:
-    """The controller's weights must give a finite LQR gain (the Riccati solver fails or
-    overflows on extreme ones, e.g. q = 1e308 or r = 5e-324)."""
-    if not _lqr_finite(tuple(ctl.q), ctl.r):
-        raise ConfigError(
-            f"controller.q = {list(ctl.q)}, controller.r = {ctl.r:g}: the LQR has no finite solution for these weights"
-        )
-
-
-@functools.lru_cache(maxsize=256)
-def _lqr_finite(q: tuple[float, ...], r: float) -> bool:
-    """Whether the weights give a finite gain (cached: a plan's configs share a few weights)."""
-    import warnings
-
-    import numpy as np
-
-    from .control.lqr import axis_lqr_gain
-
-    try:
-        with warnings.catch_warnings(), np.errstate(all="ignore"):
-            warnings.simplefilter("ignore")  # the solver's own overflow warnings: the message says it
-            gain = axis_lqr_gain((q[0], q[1]), r)
-    except (np.linalg.LinAlgError, ValueError, ZeroDivisionError, OverflowError):
-        return False
-    return bool(np.isfinite(gain).all())
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

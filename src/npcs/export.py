@@ -10,7 +10,7 @@ Topics, one message per tick, stamped with the run's time (from 0):
   holds (tool pointing down). For the axis plant the position is ``(x1, 0, 0)``.
 
 A run's trace keeps the TCP, not the joints: the joint states are the arm model's inverse
-kinematics of the TCP path with the held orientation (``npcs.report.robot.arm_joint_path``,
+kinematics of the TCP path with the held orientation (``npcs.plants.ur5_model.arm_joint_path``,
 one continuous branch from ``plant.ur.ik_seed_rad``), and the joint velocities map the TCP
 velocity through the Jacobian. The servo holds the orientation to about 2e-3 rad, so these
 are the simulated joints to that accuracy.
@@ -105,8 +105,7 @@ def export_mcap(run_dir: str | Path, out: str | Path | None = None, *, force: bo
         q = actual[:, :1]
         qd = np.asarray(trace["x2"], dtype=float)[:, None]
     else:
-        from .plants.ur5_model import geometric_jacobian, ur_model
-        from .report.robot import arm_joint_path
+        from .plants.ur5_model import arm_joint_path, geometric_jacobian, ur_model
 
         names = list(UR_JOINT_NAMES)
         q = arm_joint_path(actual, cfg)

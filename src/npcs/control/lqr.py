@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -34,6 +34,8 @@ def lqr_gain(a: ArrayLike, b: ArrayLike, q: ArrayLike, r: ArrayLike) -> NDArray[
         b_ = b_[:, None]
     q_ = np.atleast_2d(np.asarray(q, dtype=float))
     r_ = np.atleast_2d(np.asarray(r, dtype=float))
+    import scipy.linalg
+
     s = scipy.linalg.solve_continuous_are(a_, b_, q_, r_)
     return np.asarray(np.linalg.solve(r_, b_.T @ s), dtype=float)
 
@@ -41,18 +43,31 @@ def lqr_gain(a: ArrayLike, b: ArrayLike, q: ArrayLike, r: ArrayLike) -> NDArray[
 def axis_lqr_gain(
     q: tuple[float, float], r: float, theta: tuple[float, float, float] = (1.0, 0.0, 0.0)
 ) -> NDArray[np.float64]:
-    """The gain of one axis, ``x1' = x2, x2' = theta1 u + theta2 x2``.
+    """The gain of one axis, ``x1' = x2, x2' = theta1 u + theta2 x2``, Q = diag(q1, q2), R = r.
+
+    The 2 x 2 Riccati equation solved in closed form (tests hold it to scipy's and
+    python-control's solvers): with ``p12 = sqrt(q1 r) / theta1``,
+
+        K1 = sqrt(q1 / r),    K2 = (theta2 + sqrt(theta2^2 + theta1^2 (2 p12 + q2) / r)) / theta1.
 
     For the paper's weights Q = diag(1, 0.5), R = 0.1 and the nominal model this is
-    K = [3.1623, 3.3652].
+    K = [3.1623, 3.3652]. Non-finite entries mean the weights have no usable solution
+    (q = 1e308 overflows, r = 5e-324 divides by almost nothing).
 
     Returns
     -------
     ndarray, shape (2,)
     """
-    a = [[0.0, 1.0], [0.0, theta[1]]]
-    b = [0.0, theta[0]]
-    return lqr_gain(a, b, np.diag(q), [[r]])[0]
+    t1, t2 = float(theta[0]), float(theta[1])
+    q1, q2, r_ = float(q[0]), float(q[1]), float(r)
+    if not (t1 > 0.0 and r_ > 0.0 and q1 >= 0.0 and q2 >= 0.0):
+        raise ValueError("the axis LQR needs theta1 > 0, r > 0 and q >= 0")
+    with np.errstate(all="ignore"):
+        k1 = math.sqrt(q1 / r_) if q1 / r_ < math.inf else math.inf
+        p12 = math.sqrt(q1 * r_) / t1
+        inner = t2 * t2 + t1 * t1 * (2.0 * p12 + q2) / r_
+        k2 = (t2 + math.sqrt(inner)) / t1 if inner < math.inf else math.inf
+    return np.array([k1, k2])
 
 
 def delay_margin_s(gain: ArrayLike, theta: tuple[float, float, float] = (1.0, 0.0, 0.0)) -> float:
@@ -142,6 +157,8 @@ def sampled_weights(
     big[: n + m, : n + m] = -ext.T
     big[: n + m, n + m :] = w
     big[n + m :, n + m :] = ext
+    import scipy.linalg
+
     e = scipy.linalg.expm(big * dt)
     f22 = e[n + m :, n + m :]
     cost = f22.T @ e[: n + m, n + m :]
@@ -166,6 +183,8 @@ def dlqr(phi: ArrayLike, gamma: ArrayLike, qd: ArrayLike, rd: ArrayLike, nd: Arr
     qd_ = np.atleast_2d(np.asarray(qd, dtype=float))
     rd_ = np.atleast_2d(np.asarray(rd, dtype=float))
     nd_ = np.asarray(nd, dtype=float).reshape(gamma_.shape)
+    import scipy.linalg
+
     s = scipy.linalg.solve_discrete_are(phi_, gamma_, qd_, rd_, s=nd_)
     gain = np.linalg.solve(rd_ + gamma_.T @ s @ gamma_, gamma_.T @ s @ phi_ + nd_.T)
     poles = np.linalg.eigvals(phi_ - gamma_ @ gain)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from ..config import ControllerConfig
+from ..config import ConfigError, ControllerConfig
 from ..network.wire import ControlPacket, StatePacket
 from ..rules import ControllerCore, ReferenceWindow
 from .lqr import axis_lqr_gain
@@ -36,6 +36,10 @@ class ControlUnit(ControllerCore):
     def __init__(self, cfg: ControllerConfig, *, time_step: float, reference: ReferenceWindow) -> None:
         n_axes = int(np.asarray(reference.at_ticks(0, 1)).shape[0])
         gain = np.ascontiguousarray(axis_lqr_gain(cfg.q, cfg.r), dtype=float)
+        if not np.isfinite(gain).all():
+            raise ConfigError(
+                f"controller.q = {list(cfg.q)}, controller.r = {cfg.r:g}: the LQR has no finite solution for these weights"
+            )
         super().__init__(
             n_axes,
             time_step=time_step,

@@ -251,12 +251,11 @@ class ResultStore:
         return replaced
 
     def _clear_report(self) -> None:
-        """Remove the table, report and figures of the plan this directory held before."""
-        from ..report.figures import FIGURES
-
-        for name in (*REPORT_FILES, *FIGURES, "meta.json"):
+        """Remove the table, report and figures of the plan this directory held before (every
+        PNG at the store's top level is a figure of its report)."""
+        for path in (*(self.root / n for n in (*REPORT_FILES, "meta.json")), *self.root.glob("*.png")):
             with contextlib.suppress(FileNotFoundError):
-                (self.root / name).unlink()
+                path.unlink()
 
     def __len__(self) -> int:
         return len(self._records)

@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..ur_models import UR_MODEL_NAMES, ur_model_data
 
 if TYPE_CHECKING:
-    from ..config import URConfig
+    from ..config import Config, URConfig
 
 __all__ = [
     "URModel",
@@ -543,6 +543,18 @@ def ur_mjcf(
         '    <geom name="floor" type="plane" size="1.5 1.5 0.05" pos="0 0 -0.0005" material="floor"/>',
         '    <geom name="base" type="cylinder" size="0.075 0.03" pos="0 0 0.03" material="joint"/>',
     ]
+    lines += _mjcf_chain(m, payload_kg)
+    lines += ["  </worldbody>", "  <actuator>"]
+    for i, name in enumerate(JOINT_NAMES):
+        lim = float(m.torque_limit[i])
+        lines.append(f'    <motor name="{name}" joint="{name}" ctrlrange="{-lim:g} {lim:g}"/>')
+    lines += ["  </actuator>", "</mujoco>", ""]
+    return "\n".join(lines)
+
+
+def _mjcf_chain(m: URModel, payload_kg: float) -> list[str]:
+    """The six links as nested bodies (DH frames), the flange site and the payload."""
+    lines: list[str] = []
     indent = "    "
     for i in range(6):
         d, a, alpha = float(m.dh_d[i]), float(m.dh_a[i]), float(m.dh_alpha[i])
@@ -579,12 +591,7 @@ def ur_mjcf(
     for _ in range(6):
         indent = indent[:-2]
         lines.append(f"{indent}</body>")
-    lines += ["  </worldbody>", "  <actuator>"]
-    for i, name in enumerate(JOINT_NAMES):
-        lim = float(m.torque_limit[i])
-        lines.append(f'    <motor name="{name}" joint="{name}" ctrlrange="{-lim:g} {lim:g}"/>')
-    lines += ["  </actuator>", "</mujoco>", ""]
-    return "\n".join(lines)
+    return lines
 
 
 ur5_mjcf = ur_mjcf
@@ -826,3 +833,15 @@ def solve_linear(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:  # 
         for j in range(r + 1, n):
             acc -= mat[r, j] * out[j]
         out[r] = acc / mat[r, r]
+
+
+def arm_joint_path(positions: FloatArray, cfg: Config | None = None) -> FloatArray:
+    """Joint angles [rad] placing the flange at each TCP position (shape (n, 3) [m]) with the
+    plant's held orientation, each solved from the previous one (one continuous branch)."""
+    seed = np.asarray(cfg.plant.ur.ik_seed_rad if cfg is not None else HOME_Q, dtype=float)
+    model = ur_model(cfg.plant.ur.model) if cfg is not None else None
+    out = np.empty((len(positions), 6))
+    for i, p in enumerate(positions):
+        seed = solve_ik(p, TOOL_DOWN, seed=seed, tol=1e-10, model=model)
+        out[i] = seed
+    return out

@@ -16,7 +16,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..cli import UsageError, _add_config_args, ensure_out_dir
+from ..clikit import add_config_args, ensure_out_dir
+from ..errors import UsageError
 
 __all__ = ["register"]
 
@@ -32,7 +33,7 @@ def register(sub: Any) -> None:
         "--listen", required=True, metavar="HOST:PORT", help="address to receive control packets on"
     )
     p.add_argument("--controller", required=True, metavar="HOST:PORT", help="where to send state packets")
-    _add_config_args(p)
+    add_config_args(p)
     _add_key_args(p)
     p.add_argument("--duration", type=float, metavar="S", help="run this long (sets sim.duration_s)")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -42,7 +43,7 @@ def register(sub: Any) -> None:
 
     p = sub.add_parser("controller", help="run the controller node: answer state packets over UDP")
     p.add_argument("--listen", required=True, metavar="HOST:PORT", help="address to receive state packets on")
-    _add_config_args(p)
+    add_config_args(p)
     _add_key_args(p)
     p.add_argument(
         "--session",
@@ -58,7 +59,7 @@ def register(sub: Any) -> None:
         "realtime",
         help="run plant and controller as processes over UDP on 127.0.0.1, through the configured channels",
     )
-    _add_config_args(p)
+    add_config_args(p)
     _add_key_args(p, realtime=True)
     p.add_argument("--duration", type=float, metavar="S", help="run this long (sets sim.duration_s)")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -194,7 +195,7 @@ class _LiveLine:
 
 
 def _print_realtime_summary(metrics: dict[str, Any]) -> None:
-    from ..cli import _print_summary
+    from ..clikit import print_summary as _print_summary
 
     _print_summary(metrics)  # a standalone plant counts what it sent and what it got
 

@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from ..cli import UsageError
 from ..config import Config, config_to_toml
+from ..errors import UsageError
 from ..network.auth import KEY_ENV, generate_key, new_session_id
 from ..result import RunResult
 from .clock import now

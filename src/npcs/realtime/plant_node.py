@@ -34,17 +34,17 @@ from numpy.typing import NDArray
 from ..config import Config
 from ..control.compensator import DelayCompensator
 from ..control.lqr import axis_lqr_gain
+from ..loop import PlantTick, TickOutcome
 from ..network.auth import ControllerGuard, PlantGuard, connect
 from ..network.wire import (
     ControlPacket,
     Header,
     HelloPacket,
     Packet,
-    StatePacket,
     WireError,
 )
 from ..plants import make_plants
-from ..rules import PlantSide, ReferenceWindow, ideal_inputs
+from ..rules import ReferenceWindow
 from .clock import TickClock, now
 from .process import StopFlag, SupervisorLink
 from .udp import MAX_DATAGRAM, Address, kernel_drops
@@ -277,50 +277,26 @@ class PlantNode:
     ) -> PlantRecord:
         """Tick from ``epoch`` until the configured duration, a stop request or divergence."""
         cfg = self.cfg
-        rt = cfg.realtime
-        dt = cfg.sim.time_step_s
-        n = self.n_ticks
-        na = self.n_axes
-        clock = TickClock(epoch, dt, spin_s=rt.spin_s)
-        plant, ideal, comp, guard = self.plant, self.ideal, self.comp, self.guard
-        sock, dest = self.sock, self.controller
-        gain, limit, ref = self.gain, cfg.plant.accel_limit_mps2, self.ref
-        divergence = cfg.sim.divergence_m
-        lateness = np.full(n, np.nan)
-        work = np.full(n, np.nan)
-        t_state = np.full(n, np.nan)
-        xs = np.full((n, na, 2), np.nan)
-        xis = np.full((n, na, 2), np.nan)
-        ys = np.full((n, na, 2), np.nan)
-        rs = np.full((n, na), np.nan)
-        us = np.full((n, na), np.nan)
-        uis = np.full((n, na), np.nan)
-        thetas = np.full((n, na, 3), np.nan)
-        in_use_answer = np.full(n, -1.0)
-        in_use_seq = np.full(n, -1.0)
-        braking = np.zeros(n, dtype=bool)
-        clamped = np.zeros(n, dtype=bool)
-        rfds: list[Any] = [sock] if link is None else [sock, link]
-        in_use = -1
-        trips_before_loop = -1
-        side = PlantSide(na)
-        diverged = False
-        ticks_run = 0
-        status_every = max(1, round(STATUS_EVERY_S / dt))
-        late_threshold = rt.late_tick_s
-        late = 0
-        missed = 0
-        recent_max = 0.0
-        wake_until = 0.0
-        budget = RECEIVE_BUDGET
-        resting = [r for r in rfds if r is not sock]
+        run = _Run(self.n_ticks, self.n_axes, cfg.sim.time_step_s, cfg.realtime.late_tick_s)
+        tick = PlantTick(
+            self.plant,
+            self.ideal,
+            self.comp,
+            self.ref,
+            self.gain,
+            cfg.plant.accel_limit_mps2,
+            cfg.sim.divergence_m,
+        )
+        clock = TickClock(epoch, cfg.sim.time_step_s, spin_s=cfg.realtime.spin_s)
+        rfds: list[Any] = [self.sock] if link is None else [self.sock, link]
+        resting = [r for r in rfds if r is not self.sock]
+        status_every = max(1, round(STATUS_EVERY_S / cfg.sim.time_step_s))
 
         def idle(timeout: float) -> None:
-            nonlocal budget
-            ready, _, _ = select.select(rfds if budget > 0 else resting, [], [], timeout)
+            ready, _, _ = select.select(rfds if run.budget > 0 else resting, [], [], timeout)
             for r in ready:
-                if r is sock:
-                    budget -= self._receive(budget, until=wake_until)
+                if r is self.sock:
+                    run.budget -= self._receive(run.budget, until=run.wake_until)
                 elif link is not None:
                     for cmd in link.commands():
                         if cmd == "stop":
@@ -331,99 +307,86 @@ class PlantNode:
 
         gc.disable()
         try:
-            for k in range(n):
+            for k in range(self.n_ticks):
                 if stop:
                     break
-                wake_until = clock.deadline(k) - rt.spin_s
-                budget = RECEIVE_BUDGET
-                lat = clock.wait(k, idle)
+                run.wake_until = clock.deadline(k) - cfg.realtime.spin_s
+                run.budget = RECEIVE_BUDGET
+                run.started(k, clock.wait(k, idle))
                 t0 = now()
-                lateness[k] = lat
-                if lat > late_threshold:
-                    late += 1
-                if lat >= dt:
-                    missed += 1
-                if lat > recent_max:
-                    recent_max = lat
-                # 1. sample and send the state
-                y = plant.measure(k)
-                sp = StatePacket(k, side.samples(y), comp.in_use_answer, comp.in_use_arrival, side.flags)
-                data = guard.seal(sp)
-                try:
-                    sock.sendto(data, dest)
-                    self.counts["state_packets_sent"] += 1
-                except OSError:
-                    self.counts["send_errors"] += 1
-                t_state[k] = now()
-                self._last_sent = k
-                # 2. every valid control packet that came by now
-                self._receive(TICK_DRAIN_LIMIT, until=now() + TICK_DRAIN_S)
-                if self._inbox:
-                    for pkt, seq, t_arr in self._inbox:
-                        ok = comp.receive(pkt, k)
-                        if ok:
-                            if in_use < 0:  # the loop closes: later brake trips are the watchdog's
-                                trips_before_loop = comp.brake_trips
-                            in_use = seq
-                        self._log_arrival(seq, t_arr, k, ok)
-                    self._inbox.clear()
-                # 3. apply
-                u = comp.input_for(k, y[:, 1])
-                x = plant.state
-                xi = ideal.state
-                ref_k = ref.at_ticks(k, k + 1)[:, 0, :]
-                ui = ideal_inputs(ideal.measure(k), ref_k, gain, limit)
-                xs[k] = x
-                xis[k] = xi
-                ys[k] = y
-                rs[k] = ref_k[:, 0]
-                us[k] = u
-                uis[k] = ui
-                thetas[k] = plant.theta_at(k)
-                in_use_answer[k] = comp.in_use_answer
-                in_use_seq[k] = in_use
-                braking[k] = comp.braking
-                clamped[k] = comp.clamped
-                plant.step(k, u)
-                ideal.step(k, ui)
-                # a plant with limits may apply its own brake instead of u; it reports what it applied
-                side.applied(comp, y, plant.applied, bool(plant.braking))
-                ticks_run = k + 1
-                work[k] = now() - t0
-                if not np.abs(x[:, 0] - xi[:, 0]).max() <= divergence:  # NaN counts as diverged
-                    diverged = True
+                if self._tick(k, tick, run):
                     break
+                run.work[k] = now() - t0
                 if k % status_every == 0 and (link is not None or on_status is not None):
-                    status = {
-                        "t": round(k * dt, 3),
-                        "tick": k,
-                        "ticks": n,
-                        "late": late,
-                        "missed": missed,
-                        "late_max_ms": round(recent_max * 1e3, 3),
-                        "braking": bool(comp.braking),
-                        "brake_trips": comp.brake_trips,
-                        "watchdog_trips": comp.brake_trips - trips_before_loop
-                        if trips_before_loop >= 0
-                        else 0,
-                        "rejected": guard.rejected_total,
-                        "accepted": comp.accepted,
-                    }
-                    recent_max = 0.0
-                    if link is not None:
-                        link.status(status)
-                    if on_status is not None:
-                        on_status(status)
+                    self._status(k, run, link, on_status)
         finally:
             gc.enable()
+        return self._record(epoch, run, stop, link)
+
+    def _tick(self, k: int, tick: PlantTick, run: _Run) -> bool:
+        """One tick: send the state, take what arrived, apply; True when the run diverged."""
+        data = self.guard.seal(tick.sample(k))
+        try:
+            self.sock.sendto(data, self.controller)
+            self.counts["state_packets_sent"] += 1
+        except OSError:
+            self.counts["send_errors"] += 1
+        run.t_state[k] = now()
+        self._last_sent = k
+        # every valid control packet that came by now
+        self._receive(TICK_DRAIN_LIMIT, until=now() + TICK_DRAIN_S)
+        if self._inbox:
+            for pkt, seq, t_arr in self._inbox:
+                ok = tick.offer(pkt, k)
+                if ok:
+                    if run.in_use < 0:  # the loop closes: later brake trips are the watchdog's
+                        run.trips_before_loop = self.comp.brake_trips
+                    run.in_use = seq
+                self._log_arrival(seq, t_arr, k, ok)
+            self._inbox.clear()
+        out = tick.apply(k)
+        run.store(k, out, self.comp)
+        run.ticks_run = k + 1
+        run.diverged = out.diverged
+        return out.diverged
+
+    def _status(
+        self,
+        k: int,
+        run: _Run,
+        link: SupervisorLink | None,
+        on_status: Callable[[dict[str, Any]], None] | None,
+    ) -> None:
+        comp = self.comp
+        status = {
+            "t": round(k * run.dt, 3),
+            "tick": k,
+            "ticks": run.n,
+            "late": run.late,
+            "missed": run.missed,
+            "late_max_ms": round(run.recent_max * 1e3, 3),
+            "braking": bool(comp.braking),
+            "brake_trips": comp.brake_trips,
+            "watchdog_trips": comp.brake_trips - run.trips_before_loop if run.trips_before_loop >= 0 else 0,
+            "rejected": self.guard.rejected_total,
+            "accepted": comp.accepted,
+        }
+        run.recent_max = 0.0
+        if link is not None:
+            link.status(status)
+        if on_status is not None:
+            on_status(status)
+
+    def _record(self, epoch: float, run: _Run, stop: StopFlag, link: SupervisorLink | None) -> PlantRecord:
+        comp, guard, sock = self.comp, self.guard, self.sock
         if link is not None:
             self.counts["status_dropped"] = link.dropped
         self.counts["kernel_drops"] = kernel_drops(sock)
         self.counts["epochs_adopted"] = guard.epochs_adopted
         self.counts.update(
             {
-                "late_ticks": late,
-                "missed_ticks": missed,
+                "late_ticks": run.late,
+                "missed_ticks": run.missed,
                 "stale_packets": comp.stale,
                 "hold_ticks": comp.hold_ticks,
                 "early_ticks": comp.early_ticks,
@@ -435,33 +398,17 @@ class PlantNode:
                 "control_packets_accepted": comp.accepted,
             }
         )
-        plant_counters: dict[str, int] = {}
-        for prefix, p in (("", plant), ("ideal_", ideal)):
-            counters = getattr(p, "counters", None)
-            if counters is not None:
-                plant_counters.update({prefix + key: int(v) for key, v in counters().items()})
-        m = ticks_run
+        plant_counters = {k: int(v) for k, v in self.plant.counters().items()}
+        plant_counters.update({"ideal_" + k: int(v) for k, v in self.ideal.counters().items()})
+        m = run.ticks_run
         return PlantRecord(
             epoch=epoch,
             session=self.session,
-            n_axes=na,
+            n_axes=self.n_axes,
             ticks_run=m,
-            diverged=diverged,
-            stopped_early=bool(stop) and not diverged and m < n,
-            lateness=lateness[:m],
-            work=work[:m],
-            t_state=t_state[:m],
-            x=xs[:m],
-            xi=xis[:m],
-            y=ys[:m],
-            r=rs[:m],
-            u=us[:m],
-            ui=uis[:m],
-            theta=thetas[:m],
-            in_use_answer=in_use_answer[:m],
-            in_use_seq=in_use_seq[:m],
-            braking=braking[:m],
-            clamped=clamped[:m],
+            diverged=run.diverged,
+            stopped_early=bool(stop) and not run.diverged and m < run.n,
+            **run.arrays(m),
             arrivals=self._arrivals[: self._n_arrivals].copy(),
             counts=dict(self.counts),
             rejected=dict(guard.rejected),
@@ -475,6 +422,65 @@ class PlantNode:
             return
         self._arrivals[i] = (seq, t_arr, tick, 1.0 if accepted else 0.0)
         self._n_arrivals = i + 1
+
+
+class _Run:
+    """One run's record as it is written, tick by tick, and its timing counters."""
+
+    def __init__(self, n: int, na: int, dt: float, late_threshold: float) -> None:
+        self.n, self.dt, self.late_threshold = n, dt, late_threshold
+        self.lateness = np.full(n, np.nan)
+        self.work = np.full(n, np.nan)
+        self.t_state = np.full(n, np.nan)
+        self.x = np.full((n, na, 2), np.nan)
+        self.xi = np.full((n, na, 2), np.nan)
+        self.y = np.full((n, na, 2), np.nan)
+        self.r = np.full((n, na), np.nan)
+        self.u = np.full((n, na), np.nan)
+        self.ui = np.full((n, na), np.nan)
+        self.theta = np.full((n, na, 3), np.nan)
+        self.in_use_answer = np.full(n, -1.0)
+        self.in_use_seq = np.full(n, -1.0)
+        self.braking = np.zeros(n, dtype=bool)
+        self.clamped = np.zeros(n, dtype=bool)
+        self.in_use = -1
+        self.trips_before_loop = -1
+        self.diverged = False
+        self.ticks_run = 0
+        self.late = 0
+        self.missed = 0
+        self.recent_max = 0.0
+        self.wake_until = 0.0
+        self.budget = RECEIVE_BUDGET
+
+    def started(self, k: int, lateness: float) -> None:
+        self.lateness[k] = lateness
+        if lateness > self.late_threshold:
+            self.late += 1
+        if lateness >= self.dt:
+            self.missed += 1
+        if lateness > self.recent_max:
+            self.recent_max = lateness
+
+    def store(self, k: int, out: TickOutcome, comp: DelayCompensator) -> None:
+        self.x[k] = out.x
+        self.xi[k] = out.xi
+        self.y[k] = out.y
+        self.r[k] = out.r
+        self.u[k] = out.u
+        self.ui[k] = out.ui
+        self.theta[k] = out.theta
+        self.in_use_answer[k] = comp.in_use_answer
+        self.in_use_seq[k] = self.in_use
+        self.braking[k] = comp.braking
+        self.clamped[k] = comp.clamped
+
+    def arrays(self, m: int) -> dict[str, Any]:
+        names = ("lateness", "work", "t_state", "x", "xi", "y", "r", "u", "ui", "theta")
+        out: dict[str, Any] = {name: getattr(self, name)[:m] for name in names}
+        for name in ("in_use_answer", "in_use_seq", "braking", "clamped"):
+            out[name] = getattr(self, name)[:m]
+        return out
 
 
 def brake_episodes(braking: NDArray[np.bool_], dt: float) -> list[tuple[float, float | None]]:

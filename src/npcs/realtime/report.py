@@ -88,56 +88,113 @@ def assemble(
         More keys for the metrics (e.g. how the controller process ended).
     """
     dt = cfg.sim.time_step_s
-    n = plant.ticks_run
-    na = plant.n_axes
-    t_tick = plant.epoch + np.arange(n) * dt + plant.lateness
-    theta_hat = np.tile(np.asarray(NOMINAL_THETA, dtype=float), (n, na, 1))
-    rtt_est = np.full(n, cfg.controller.initial_rtt_s)
-    fb_delay = np.full(n, np.nan)
-    fwd_in_use = np.full(n, np.nan)
-    fwd_all = np.zeros(0)
-    fwd_seq = np.zeros(0, dtype=np.int64)
-    fb_seq_delay: tuple[NDArray[np.int64], FloatArray] = (np.zeros(0, dtype=np.int64), np.zeros(0))
-    rtt_samples: list[int] = []
-    csum: dict[str, Any] = controller_summary(np.zeros((0, len(LOG_COLUMNS) + 3 * na)), {})
-    if controller is not None:
+    view = _ControllerView(cfg, plant, controller)
+    trace = _trace(plant, dt, view.theta_hat, view.rtt_est, view.fwd_in_use, view.fb_delay)
+    metrics = metrics_from_trace(
+        trace,
+        n_axes=plant.n_axes,
+        time_step=dt,
+        eval_start_s=cfg.sim.eval_start_s,
+        accel_limit=cfg.plant.accel_limit_mps2,
+        ticks_run=plant.ticks_run,
+        diverged=plant.diverged,
+        rtt_samples_ticks=view.rtt_samples,
+        lqr_gain=axis_lqr_gain(cfg.controller.q, cfg.controller.r),
+        counts=_counts(plant, view.csum),
+        wall_time_s=wall_time_s,
+    )
+    more: dict[str, Any] = {}
+    if controller is None:  # only the controller's log knows these: unknown, not zero
+        more.update(dict.fromkeys(_CONTROLLER_ONLY))
+    more.update(_realtime_keys(cfg, plant, view, controller is not None))
+    if relay_packets is not None:
+        more.update(_delay_excess(relay_packets, view))
+    if relay is not None:
+        more["relay"] = relay
+    if extra:
+        more.update(extra)
+    return RunResult(cfg, metrics.with_extra(**more), trace)
+
+
+_CONTROLLER_ONLY = (
+    "state_packets_delivered",
+    "control_packets_sent",
+    "control_bytes",
+    "controller_bytes_per_s",
+    "old_states",
+    "horizon_overruns",
+    "unanswered_states",
+    "nonfinite_plans",
+)
+
+
+class _ControllerView:
+    """The controller's log placed on the plant's ticks (its newest answer before each tick
+    started), and the one-way delays measured end to end."""
+
+    def __init__(
+        self, cfg: Config, plant: PlantRecord, controller: tuple[FloatArray, dict[str, int]] | None
+    ) -> None:
+        n, na = plant.ticks_run, plant.n_axes
+        self.theta_hat = np.tile(np.asarray(NOMINAL_THETA, dtype=float), (n, na, 1))
+        self.rtt_est = np.full(n, cfg.controller.initial_rtt_s)
+        self.fb_delay = np.full(n, np.nan)
+        self.fwd_in_use = np.full(n, np.nan)
+        self.fwd_all = np.zeros(0)
+        self.fwd_seq = np.zeros(0, dtype=np.int64)
+        self.fb_seq_delay: tuple[NDArray[np.int64], FloatArray] = (np.zeros(0, dtype=np.int64), np.zeros(0))
+        self.rtt_samples: list[int] = []
+        self.csum: dict[str, Any] = controller_summary(np.zeros((0, len(LOG_COLUMNS) + 3 * na)), {})
+        if controller is None:
+            return
         rows_all, counts = controller
         rows = rows_all[rows_all[:, _COL["session"]] == 0] if rows_all.size else rows_all
-        csum = controller_summary(rows, counts)
+        self.csum = controller_summary(rows, counts)
         if rows.shape[0]:
-            t_done = rows[:, _COL["t_done"]]
-            idx = np.searchsorted(t_done, t_tick, side="right") - 1
-            have = idx >= 0
-            w = len(LOG_COLUMNS)
-            theta_hat[have] = rows[idx[have], w:].reshape(-1, na, 3)
-            rtt_est[have] = rows[idx[have], _COL["rtt_s"]]
-            ticks = rows[:, _COL["tick"]].astype(np.int64)
-            ok = (ticks >= 0) & (ticks < n)
-            fb_delay[ticks[ok]] = rows[ok, _COL["t_recv"]] - plant.t_state[ticks[ok]]
-            # the plant's state packet of tick k has sequence number k + 1
-            fb_seq_delay = (ticks[ok] + 1, rows[ok, _COL["t_recv"]] - plant.t_state[ticks[ok]])
-            samples = rows[:, _COL["rtt_sample"]]
-            rtt_samples = [int(s) for s in samples[samples >= 0]]
-            seqs = rows[:, _COL["seq"]]
-            sent = seqs >= 1
-            if sent.any():
-                size = int(seqs[sent].max()) + 1
-                send_time = np.full(size, np.nan)
-                send_time[seqs[sent].astype(np.int64)] = t_done[sent]
-                arr_time = np.full(size, np.nan)
-                arr = plant.arrivals
-                if arr.size:
-                    s = arr[:, 0].astype(np.int64)
-                    inside = (s >= 1) & (s < size)
-                    fwd_all = arr[inside, 1] - send_time[s[inside]]
-                    fwd_seq = s[inside]
-                    arr_time[s[inside]] = arr[inside, 1]
-                use = plant.in_use_seq.astype(np.int64)
-                known = (use >= 1) & (use < size)
-                fwd_in_use[known] = arr_time[use[known]] - send_time[use[known]]
-    trace = _trace(plant, dt, theta_hat, rtt_est, fwd_in_use, fb_delay)
+            self._place(cfg, plant, rows)
+            self._forward(plant, rows)
+
+    def _place(self, cfg: Config, plant: PlantRecord, rows: FloatArray) -> None:
+        n, na, dt = plant.ticks_run, plant.n_axes, cfg.sim.time_step_s
+        t_tick = plant.epoch + np.arange(n) * dt + plant.lateness
+        idx = np.searchsorted(rows[:, _COL["t_done"]], t_tick, side="right") - 1
+        have = idx >= 0
+        w = len(LOG_COLUMNS)
+        self.theta_hat[have] = rows[idx[have], w:].reshape(-1, na, 3)
+        self.rtt_est[have] = rows[idx[have], _COL["rtt_s"]]
+        ticks = rows[:, _COL["tick"]].astype(np.int64)
+        ok = (ticks >= 0) & (ticks < n)
+        self.fb_delay[ticks[ok]] = rows[ok, _COL["t_recv"]] - plant.t_state[ticks[ok]]
+        # the plant's state packet of tick k has sequence number k + 1
+        self.fb_seq_delay = (ticks[ok] + 1, rows[ok, _COL["t_recv"]] - plant.t_state[ticks[ok]])
+        samples = rows[:, _COL["rtt_sample"]]
+        self.rtt_samples = [int(s) for s in samples[samples >= 0]]
+
+    def _forward(self, plant: PlantRecord, rows: FloatArray) -> None:
+        seqs = rows[:, _COL["seq"]]
+        sent = seqs >= 1
+        if not sent.any():
+            return
+        size = int(seqs[sent].max()) + 1
+        send_time = np.full(size, np.nan)
+        send_time[seqs[sent].astype(np.int64)] = rows[sent, _COL["t_done"]]
+        arr_time = np.full(size, np.nan)
+        arr = plant.arrivals
+        if arr.size:
+            s = arr[:, 0].astype(np.int64)
+            inside = (s >= 1) & (s < size)
+            self.fwd_all = arr[inside, 1] - send_time[s[inside]]
+            self.fwd_seq = s[inside]
+            arr_time[s[inside]] = arr[inside, 1]
+        use = plant.in_use_seq.astype(np.int64)
+        known = (use >= 1) & (use < size)
+        self.fwd_in_use[known] = arr_time[use[known]] - send_time[use[known]]
+
+
+def _counts(plant: PlantRecord, csum: dict[str, Any]) -> dict[str, int | None]:
+    """The counters of :data:`npcs.metrics.COUNT_KEYS`, from whichever node knows each."""
     pc = plant.counts
-    counts = {
+    return {
         "state_packets_sent": pc.get("state_packets_sent", 0),
         "state_packets_delivered": csum["state_packets_valid"],
         "control_packets_sent": csum["control_packets_sent"],
@@ -157,99 +214,79 @@ def assemble(
         "nonfinite_plans": csum["nonfinite_plans"],
         **plant.plant_counters,
     }
-    metrics = metrics_from_trace(
-        trace,
-        n_axes=na,
-        time_step=dt,
-        eval_start_s=cfg.sim.eval_start_s,
-        accel_limit=cfg.plant.accel_limit_mps2,
-        ticks_run=n,
-        diverged=plant.diverged,
-        rtt_samples_ticks=rtt_samples,
-        lqr_gain=axis_lqr_gain(cfg.controller.q, cfg.controller.r),
-        counts=counts,
-        wall_time_s=wall_time_s,
-    )
-    more: dict[str, Any] = {}
-    if controller is None:  # only the controller's log knows these: unknown, not zero
-        for key in (
-            "state_packets_delivered",
-            "control_packets_sent",
-            "control_bytes",
-            "controller_bytes_per_s",
-            "old_states",
-            "horizon_overruns",
-            "unanswered_states",
-            "nonfinite_plans",
-        ):
-            more[key] = None
+
+
+def _realtime_keys(
+    cfg: Config, plant: PlantRecord, view: _ControllerView, has_controller: bool
+) -> dict[str, Any]:
+    """What only a real-time run has: timing, measured delays, rejections, brake episodes."""
+    dt, pc, csum = cfg.sim.time_step_s, plant.counts, view.csum
     lat50, lat99, latmax = percentiles(plant.lateness, (50.0, 99.0, 100.0))
     work50, work99, workmax = percentiles(plant.work, (50.0, 99.0, 100.0))
-    fwd_mean, fwd_p99 = _mean_p99(fwd_all)
-    fb_mean, fb_p99 = _mean_p99(fb_delay)
+    fwd_mean, fwd_p99 = _mean_p99(view.fwd_all)
+    fb_mean, fb_p99 = _mean_p99(view.fb_delay)
     episodes = brake_episodes(plant.braking, dt)
     got = np.flatnonzero(plant.in_use_answer >= 0)
     first_control_s = float(got[0] * dt) if got.size else None
     rejected_plant = {r: int(plant.rejected.get(r, 0)) for r in REJECT_REASONS}
     rejected_ctrl = dict(csum["packets_rejected"])
-    more.update(
-        {
-            "mode": "realtime",
-            "tick_lateness_p50_s": lat50,
-            "tick_lateness_p99_s": lat99,
-            "tick_lateness_max_s": latmax,
-            "late_ticks": pc.get("late_ticks", 0),
-            "missed_ticks": pc.get("missed_ticks", 0),
-            "tick_work_p50_s": work50,
-            "tick_work_p99_s": work99,
-            "tick_work_max_s": workmax,
-            "compute_time_p50_s": csum["compute_time_p50_s"],
-            "compute_time_p99_s": csum["compute_time_p99_s"],
-            "compute_time_max_s": csum["compute_time_max_s"],
-            "forward_delay_mean_s": fwd_mean,
-            "forward_delay_p99_s": fwd_p99,
-            "feedback_delay_mean_s": fb_mean,
-            "feedback_delay_p99_s": fb_p99,
-            "packets_rejected": {"plant": rejected_plant, "controller": rejected_ctrl},
-            "packets_rejected_total": sum(rejected_plant.values()) + sum(rejected_ctrl.values()),
-            "kernel_drops": {"plant": pc.get("kernel_drops"), "controller": csum["kernel_drops"]},
-            "watchdog_s": cfg.realtime.watchdog_s,
-            "brake_episodes": [list(e) for e in episodes],
-            "first_control_s": first_control_s,
-            "watchdog_trips": sum(
-                1 for a, _ in episodes if first_control_s is not None and a > first_control_s
-            ),
-            "stopped_early": plant.stopped_early,
-            "session": f"{plant.session:016x}",
-            "controller_report": controller is not None,
-            "plant_counts": dict(pc),
-        }
-    )
-    if relay_packets is not None:
-        for name, (seqs, measured) in (("forward", (fwd_seq, fwd_all)), ("feedback", fb_seq_delay)):
-            rp = relay_packets.get(name)
-            e50, e99, emean = None, None, None
-            if rp is not None and rp.size and seqs.size:
-                applied = dict(zip(rp[:, 0].astype(np.int64).tolist(), rp[:, 1].tolist(), strict=True))
-                ex = np.array(
-                    [
-                        m_ - applied[q]
-                        for q, m_ in zip(seqs.tolist(), measured.tolist(), strict=True)
-                        if q in applied
-                    ]
-                )
-                ex = ex[np.isfinite(ex)]
-                if ex.size:
-                    emean = float(ex.mean())
-                    e50, e99 = (float(v) for v in np.percentile(ex, [50, 99]))
-            more[f"{name}_delay_excess_mean_s"] = emean
-            more[f"{name}_delay_excess_p50_s"] = e50
-            more[f"{name}_delay_excess_p99_s"] = e99
-    if relay is not None:
-        more["relay"] = relay
-    if extra:
-        more.update(extra)
-    return RunResult(cfg, metrics.with_extra(**more), trace)
+    return {
+        "mode": "realtime",
+        "tick_lateness_p50_s": lat50,
+        "tick_lateness_p99_s": lat99,
+        "tick_lateness_max_s": latmax,
+        "late_ticks": pc.get("late_ticks", 0),
+        "missed_ticks": pc.get("missed_ticks", 0),
+        "tick_work_p50_s": work50,
+        "tick_work_p99_s": work99,
+        "tick_work_max_s": workmax,
+        "compute_time_p50_s": csum["compute_time_p50_s"],
+        "compute_time_p99_s": csum["compute_time_p99_s"],
+        "compute_time_max_s": csum["compute_time_max_s"],
+        "forward_delay_mean_s": fwd_mean,
+        "forward_delay_p99_s": fwd_p99,
+        "feedback_delay_mean_s": fb_mean,
+        "feedback_delay_p99_s": fb_p99,
+        "packets_rejected": {"plant": rejected_plant, "controller": rejected_ctrl},
+        "packets_rejected_total": sum(rejected_plant.values()) + sum(rejected_ctrl.values()),
+        "kernel_drops": {"plant": pc.get("kernel_drops"), "controller": csum["kernel_drops"]},
+        "watchdog_s": cfg.realtime.watchdog_s,
+        "brake_episodes": [list(e) for e in episodes],
+        "first_control_s": first_control_s,
+        "watchdog_trips": sum(1 for a, _ in episodes if first_control_s is not None and a > first_control_s),
+        "stopped_early": plant.stopped_early,
+        "session": f"{plant.session:016x}",
+        "controller_report": has_controller,
+        "plant_counts": dict(pc),
+    }
+
+
+def _delay_excess(relay_packets: dict[str, FloatArray], view: _ControllerView) -> dict[str, Any]:
+    """Per direction, how much each measured one-way delay exceeds what the relay applied."""
+    out: dict[str, Any] = {}
+    for name, (seqs, measured) in (
+        ("forward", (view.fwd_seq, view.fwd_all)),
+        ("feedback", view.fb_seq_delay),
+    ):
+        rp = relay_packets.get(name)
+        e50, e99, emean = None, None, None
+        if rp is not None and rp.size and seqs.size:
+            applied = dict(zip(rp[:, 0].astype(np.int64).tolist(), rp[:, 1].tolist(), strict=True))
+            ex = np.array(
+                [
+                    m_ - applied[q]
+                    for q, m_ in zip(seqs.tolist(), measured.tolist(), strict=True)
+                    if q in applied
+                ]
+            )
+            ex = ex[np.isfinite(ex)]
+            if ex.size:
+                emean = float(ex.mean())
+                e50, e99 = (float(v) for v in np.percentile(ex, [50, 99]))
+        out[f"{name}_delay_excess_mean_s"] = emean
+        out[f"{name}_delay_excess_p50_s"] = e50
+        out[f"{name}_delay_excess_p99_s"] = e99
+    return out
 
 
 def _trace(

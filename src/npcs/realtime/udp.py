@@ -5,7 +5,7 @@ from __future__ import annotations
 import socket
 from typing import Any
 
-from ..cli import UsageError
+from ..errors import UsageError
 
 __all__ = [
     "Address",

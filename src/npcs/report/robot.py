@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..config import Config
+from ..plants.ur5_model import arm_joint_path
 
 __all__ = ["plot_paths_3d", "render_arm", "animate_arm", "arm_joint_path", "gl_context"]
 
@@ -119,20 +120,6 @@ def plot_paths_3d(
 
 
 # --------------------------------------------------------------------------- the arm
-
-
-def arm_joint_path(positions: FloatArray, cfg: Config | None = None) -> FloatArray:
-    """Joint angles [rad] placing the flange at each TCP position (shape (n, 3) [m]) with the
-    plant's held orientation, each solved from the previous one (one continuous branch)."""
-    from ..plants.ur5_model import HOME_Q, TOOL_DOWN, solve_ik, ur_model
-
-    seed = np.asarray(cfg.plant.ur.ik_seed_rad if cfg is not None else HOME_Q, dtype=float)
-    model = ur_model(cfg.plant.ur.model) if cfg is not None else None
-    out = np.empty((len(positions), 6))
-    for i, p in enumerate(positions):
-        seed = solve_ik(p, TOOL_DOWN, seed=seed, tol=1e-10, model=model)
-        out[i] = seed
-    return out
 
 
 def _scene_of(

@@ -85,55 +85,8 @@ cdef class ChannelCore:
         lost_times=None,
         lost_flags=None,
     ):
-        empty = np.zeros(1)
-        self.delay_kind = delay_kind
-        self.base = base
-        self.omegas = np.ascontiguousarray(empty if omegas is None else omegas, dtype=np.float64)
-        self.phases = np.ascontiguousarray(empty if phases is None else phases, dtype=np.float64)
-        self.amplitudes = np.ascontiguousarray(empty if amplitudes is None else amplitudes, dtype=np.float64)
-        self.times = np.ascontiguousarray(empty if times is None else times, dtype=np.float64)
-        self.delays = np.ascontiguousarray(empty if delays is None else delays, dtype=np.float64)
-        if delay_kind == DELAY_SINES and not (
-            self.omegas.shape[0] == self.phases.shape[0] == self.amplitudes.shape[0]
-        ):
-            raise ValueError("sines: omegas, phases and amplitudes differ in length")
-        if delay_kind == DELAY_TRACE and self.times.shape[0] != self.delays.shape[0]:
-            raise ValueError("trace: times and delays differ in length")
-        self.delay_source = delay_source
-        self.delay_fn = delay_fn
-        if delay_kind == DELAY_CALLABLE and delay_fn is None:
-            raise ValueError("a callable delay needs its function")
-        self.dn = 0
-        self.di = 0
-        if delay_kind == DELAY_DRAWN and delay_source is None:
-            raise ValueError("a drawn delay needs its source")
-        self.loss_source = loss_source
-        self.ln = 0
-        self.li = 0
-        self.trace_loss = lost_times is not None and lost_flags is not None and bool(np.any(lost_flags))
-        self.lost_times = np.ascontiguousarray(empty if lost_times is None else lost_times, dtype=np.float64)
-        self.lost_flags = np.ascontiguousarray(np.zeros(1, bool) if lost_flags is None else lost_flags, dtype=np.uint8)
-        if self.trace_loss and self.lost_times.shape[0] != self.lost_flags.shape[0]:
-            raise ValueError("trace loss: times and flags differ in length")
-        if loss_kind == LOSS_DRAWN:
-            if loss_source is None:
-                raise ValueError("a drawn loss needs its source")
-            self.loss_kind = LOSS_DRAWN
-        else:
-            self.loss_kind = loss_kind if rate > 0.0 else LOSS_NONE
-        self.rate = rate
-        self.p_bg = 0.0
-        self.p_gb = 0.0
-        self.bad = False
-        if self.loss_kind in (LOSS_BERNOULLI, LOSS_GILBERT):
-            if rng is None:
-                raise ValueError("a lossy channel needs a random generator")
-            self.uniforms = UniformStream(rng)
-        if self.loss_kind == LOSS_GILBERT:
-            self.p_bg = 1.0 / mean_burst
-            self.p_gb = min(1.0, rate * self.p_bg / (1.0 - rate))
-            # start in the stationary distribution
-            self.bad = self.uniforms.next() < rate
+        self._init_delay(delay_kind, base, omegas, phases, amplitudes, times, delays, delay_source, delay_fn)
+        self._init_loss(loss_kind, rate, mean_burst, rng, loss_source, lost_times, lost_flags)
         self.rate_bps = rate_bps
         self.queue_bytes = queue_bytes
         self.keep_order = keep_order
@@ -147,6 +100,59 @@ cdef class ChannelCore:
         self.wait_s = 0.0
         self.ser_s = 0.0
         self.delay_s = 0.0
+
+    cdef int _init_delay(self, int kind, double base, omegas, phases, amplitudes, times, delays, source, fn) except -1:
+        empty = np.zeros(1)
+        self.delay_kind = kind
+        self.base = base
+        self.omegas = np.ascontiguousarray(empty if omegas is None else omegas, dtype=np.float64)
+        self.phases = np.ascontiguousarray(empty if phases is None else phases, dtype=np.float64)
+        self.amplitudes = np.ascontiguousarray(empty if amplitudes is None else amplitudes, dtype=np.float64)
+        self.times = np.ascontiguousarray(empty if times is None else times, dtype=np.float64)
+        self.delays = np.ascontiguousarray(empty if delays is None else delays, dtype=np.float64)
+        if kind == DELAY_SINES and not (self.omegas.shape[0] == self.phases.shape[0] == self.amplitudes.shape[0]):
+            raise ValueError("sines: omegas, phases and amplitudes differ in length")
+        if kind == DELAY_TRACE and self.times.shape[0] != self.delays.shape[0]:
+            raise ValueError("trace: times and delays differ in length")
+        self.delay_source = source
+        self.delay_fn = fn
+        if kind == DELAY_DRAWN and source is None:
+            raise ValueError("a drawn delay needs its source")
+        if kind == DELAY_CALLABLE and fn is None:
+            raise ValueError("a callable delay needs its function")
+        self.dn = 0
+        self.di = 0
+        return 0
+
+    cdef int _init_loss(self, int kind, double rate, double mean_burst, rng, source, lost_times, lost_flags) except -1:
+        self.loss_source = source
+        self.ln = 0
+        self.li = 0
+        self.trace_loss = lost_times is not None and lost_flags is not None and bool(np.any(lost_flags))
+        self.lost_times = np.ascontiguousarray(np.zeros(1) if lost_times is None else lost_times, dtype=np.float64)
+        self.lost_flags = np.ascontiguousarray(np.zeros(1, bool) if lost_flags is None else lost_flags, dtype=np.uint8)
+        if self.trace_loss and self.lost_times.shape[0] != self.lost_flags.shape[0]:
+            raise ValueError("trace loss: times and flags differ in length")
+        if kind == LOSS_DRAWN:
+            if source is None:
+                raise ValueError("a drawn loss needs its source")
+            self.loss_kind = LOSS_DRAWN
+        else:
+            self.loss_kind = kind if rate > 0.0 else LOSS_NONE
+        self.rate = rate
+        self.p_bg = 0.0
+        self.p_gb = 0.0
+        self.bad = False
+        if self.loss_kind in (LOSS_BERNOULLI, LOSS_GILBERT):
+            if rng is None:
+                raise ValueError("a lossy channel needs a random generator")
+            self.uniforms = UniformStream(rng)
+        if self.loss_kind == LOSS_GILBERT:
+            self.p_bg = 1.0 / mean_burst
+            self.p_gb = min(1.0, rate * self.p_bg / (1.0 - rate))
+            # start in the stationary distribution
+            self.bad = self.uniforms.next() < rate
+        return 0
 
     def delay_at(self, double t):
         """The delay function's value at ``t`` [s] (relative to the origin)."""

@@ -25,10 +25,11 @@ from collections.abc import Callable
 import numpy as np
 
 from ..config import Config
+from ..loop import PlantTick, TickOutcome
 from ..network.wire import TAG_SIZE, ControlPacket, StatePacket, decode, encode
 from ..plants import make_plants
 from ..result import RunResult
-from ..rules import EventHeap, PlantSide, ideal_inputs
+from ..rules import EventHeap
 from .parts import CHUNK_TICKS, RunParts, TraceRequest, build_parts, finish_metrics, refuse_hardware
 
 __all__ = ["simulate_objects"]
@@ -85,70 +86,17 @@ def simulate_objects(
     """Run ``cfg`` on the object engine (any plant); deterministic for a given config."""
     refuse_hardware(cfg)
     wall0 = time.perf_counter()
-    dt = cfg.sim.time_step_s
-    n_ticks = cfg.n_ticks
-    plant, ideal, reference = make_plants(cfg, n_ticks)
+    plant, ideal, reference = make_plants(cfg, cfg.n_ticks)
     parts = build_parts(cfg, reference, plant.n_axes, trace or TraceRequest())
-    na = plant.n_axes
-    unit, comp, fb, acc, ref = parts.unit, parts.comp, parts.feedback, parts.metrics, parts.reference
-    side = PlantSide(na)
-    heap, flight = EventHeap(1024), _Flight()
-    inbox: list[tuple[bytes, float, float]] = []
-    tally = [0, 0, 0]  # state packets delivered, control packets delivered, control bytes
-    ncols = acc.ncols
-    rows = np.full((CHUNK_TICKS, ncols), np.nan)
-    fwd_in_use = math.nan
-    diverged = False
-    ticks_run = 0
-    report_every = max(1, round(1.0 / dt))
+    tick = PlantTick(
+        plant, ideal, parts.comp, parts.reference, np.asarray(parts.unit.gain),
+        cfg.plant.accel_limit_mps2, cfg.sim.divergence_m,
+    )  # fmt: skip
     try:
-        for k in range(n_ticks):
-            t = k * dt
-            # 1. sample and send the state
-            y = plant.measure(k)
-            sp = StatePacket(k, side.samples(y), comp.in_use_answer, comp.in_use_arrival, side.flags)
-            data = encode(sp, seq=k)
-            arrival = fb.transmit(t, len(data) + TAG_SIZE)
-            fb_delay = math.nan
-            if arrival is not None:
-                fb_delay = arrival - t
-                heap.push(arrival, 1, _STATE, flight.put(data), t)
-            # 2. everything that arrives by now
-            _deliver(parts, heap, flight, t, inbox, tally)
-            # 3. apply
-            for payload, t_sent, t_arr in inbox:
-                _, cpkt = decode(payload)
-                assert isinstance(cpkt, ControlPacket)
-                if comp.receive(cpkt, k):
-                    fwd_in_use = t_arr - t_sent
-            inbox.clear()
-            u = comp.input_for(k, y[:, 1])
-            x, xi = plant.state, ideal.state
-            ref_k = ref.at_ticks(k, k + 1)[:, 0, :]
-            ui = ideal_inputs(ideal.measure(k), ref_k, unit.gain, cfg.plant.accel_limit_mps2)
-            row = rows[k % CHUNK_TICKS]
-            _record(row, t, x, xi, y, ref_k[:, 0], u, ui, plant.theta_at(k), np.asarray(unit.theta))
-            row[ncols - 4 :] = (unit.rtt_s, fwd_in_use, fb_delay, comp.in_use_answer)
-            acc.add_rows(row[None, :])
-            plant.step(k, u)
-            ideal.step(k, ui)
-            # a plant with limits may apply its brake instead of u; it reports what it applied
-            side.applied(comp, y, plant.applied, bool(plant.braking))
-            ticks_run = k + 1
-            if ticks_run % CHUNK_TICKS == 0:
-                parts.sink.add(rows)
-            if not np.abs(x[:, 0] - xi[:, 0]).max() <= cfg.sim.divergence_m:  # NaN counts as diverged
-                diverged = True
-                break
-            if progress is not None and k % report_every == 0:
-                progress(k, n_ticks)
+        ticks_run, diverged, tally = _run(cfg, parts, tick, progress)
     finally:
         plant.close()
         ideal.close()
-    parts.sink.add(rows[: ticks_run % CHUNK_TICKS])
-    parts.sink.close()
-    if progress is not None:
-        progress(ticks_run, n_ticks)
     counters = {key: int(v) for key, v in plant.counters().items()}
     counters.update({"ideal_" + key: int(v) for key, v in ideal.counters().items()})
     metrics = finish_metrics(
@@ -164,10 +112,64 @@ def simulate_objects(
     return RunResult(cfg, metrics, parts.sink.trace())
 
 
-def _record(row: np.ndarray, t: float, x: np.ndarray, xi: np.ndarray, y: np.ndarray, r: np.ndarray,
-            u: np.ndarray, ui: np.ndarray, theta: np.ndarray, theta_hat: np.ndarray) -> None:  # fmt: skip
+def _run(
+    cfg: Config, parts: RunParts, tick: PlantTick, progress: Callable[[int, int], None] | None
+) -> tuple[int, bool, list[int]]:
+    """The ticks, in order: (ticks run, diverged, [state delivered, control delivered, control bytes])."""
+    dt, n_ticks = cfg.sim.time_step_s, cfg.n_ticks
+    unit, fb, acc = parts.unit, parts.feedback, parts.metrics
+    heap, flight = EventHeap(1024), _Flight()
+    inbox: list[tuple[bytes, float, float]] = []
+    tally = [0, 0, 0]
+    ncols = acc.ncols
+    rows = np.full((CHUNK_TICKS, ncols), np.nan)
+    fwd_in_use = math.nan
+    diverged = False
+    ticks_run = 0
+    report_every = max(1, round(1.0 / dt))
+    for k in range(n_ticks):
+        t = k * dt
+        # 1. sample and send the state
+        data = encode(tick.sample(k), seq=k)
+        arrival = fb.transmit(t, len(data) + TAG_SIZE)
+        fb_delay = math.nan
+        if arrival is not None:
+            fb_delay = arrival - t
+            heap.push(arrival, 1, _STATE, flight.put(data), t)
+        # 2. everything that arrives by now
+        _deliver(parts, heap, flight, t, inbox, tally)
+        # 3. apply
+        for payload, t_sent, t_arr in inbox:
+            _, cpkt = decode(payload)
+            assert isinstance(cpkt, ControlPacket)
+            if tick.offer(cpkt, k):
+                fwd_in_use = t_arr - t_sent
+        inbox.clear()
+        out = tick.apply(k)
+        row = rows[k % CHUNK_TICKS]
+        _record(row, t, out, np.asarray(unit.theta))
+        row[ncols - 4 :] = (unit.rtt_s, fwd_in_use, fb_delay, tick.comp.in_use_answer)
+        acc.add_rows(row[None, :])
+        ticks_run = k + 1
+        if ticks_run % CHUNK_TICKS == 0:
+            parts.sink.add(rows)
+        if out.diverged:
+            diverged = True
+            break
+        if progress is not None and k % report_every == 0:
+            progress(k, n_ticks)
+    parts.sink.add(rows[: ticks_run % CHUNK_TICKS])
+    parts.sink.close()
+    if progress is not None:
+        progress(ticks_run, n_ticks)
+    return ticks_run, diverged, tally
+
+
+def _record(row: np.ndarray, t: float, out: TickOutcome, theta_hat: np.ndarray) -> None:
     """The per-axis part of a trace row (columns of :func:`npcs.metrics.trace_columns`)."""
-    n = x.shape[0]
+    n = out.x.shape[0]
     row[0] = t
-    per_axis = np.concatenate([x, xi, y, r[:, None], u[:, None], ui[:, None], theta, theta_hat], axis=1)
+    per_axis = np.concatenate(
+        [out.x, out.xi, out.y, out.r[:, None], out.u[:, None], out.ui[:, None], out.theta, theta_hat], axis=1
+    )
     row[1 : 1 + 15 * n] = per_axis.T.reshape(-1)

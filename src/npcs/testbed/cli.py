@@ -18,7 +18,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from ..cli import UsageError, _add_config_args
+from ..clikit import add_config_args
+from ..errors import UsageError
 
 __all__ = ["register"]
 
@@ -36,7 +37,7 @@ def register(sub: Any) -> None:
     tsub.required = True
 
     up = tsub.add_parser("up", help="create the namespaces, links and routes and start the link emulator")
-    _add_config_args(up)
+    add_config_args(up)
     _add_name(up)
     up.set_defaults(func=cmd_up)
 
@@ -51,7 +52,7 @@ def register(sub: Any) -> None:
     st.set_defaults(func=cmd_status)
 
     run = tsub.add_parser("run", help="run the real-time plant (A) and controller (B) over the testbed")
-    _add_config_args(run)
+    add_config_args(run)
     _add_name(run)
     run.add_argument("--duration", type=float, metavar="S", help="run this long (sets sim.duration_s)")
     run.add_argument(
@@ -197,7 +198,7 @@ def _print_run(m: dict[str, Any]) -> None:
     try:
         from ..realtime.cli import _print_realtime_summary
     except ImportError:  # pragma: no cover - the real-time summary moved
-        from ..cli import _print_summary as _print_realtime_summary
+        from ..clikit import print_summary as _print_realtime_summary
 
     _print_realtime_summary(m)
     tb = m["testbed"]

@@ -162,12 +162,7 @@ def run_testbed_result(
     cfg = with_overrides(cfg, cross_load=cross_load, duration_s=duration_s)
     tb = Testbed(name)
     tb.check_free()  # another live run: refused before anything is touched
-    brought_up = False
-    if tb.is_up():
-        tb.client().request({"cmd": "configure", "config": config_to_dict(cfg)})
-    else:
-        tb.up(cfg, tied=not keep_up)  # a half-dead one is taken down first
-        brought_up = True
+    brought_up = _bring_up(tb, cfg, keep_up)
     own_dir, stale = tb.claim_run()
     if stale:
         roles = ", ".join(sorted({r.role for r in stale}))
@@ -192,42 +187,20 @@ def run_testbed_result(
         tb.client().request({"cmd": "configure", "config": config_to_dict(cfg), "origin_s": epoch})
         probe_out = workdir / "probes.json"
         if probe_rate_hz > 0:
-            argv = [
-                sys.executable, "-m", "npcs.testbed.probe",
-                "--a-netns", tb.ns("A"), "--b-netns", tb.ns("B"),
-                "--duration", repr(cfg.sim.duration_s), "--rate", repr(probe_rate_hz),
-                "--drain", "0.8", "--out", str(probe_out),
-            ]  # fmt: skip
-            p, rec = spawn(argv, role="probe", log=workdir / "probe.log")
-            tb.record(rec)
-            probe_proc = (p, rec)
+            probe_proc = _start_probes(tb, cfg, probe_rate_hz, probe_out, workdir)
         nodes.go(epoch)
         t0 = time.monotonic()
         nodes.wait(timeout_s=START_LEAD_S + cfg.sim.duration_s + 60.0, on_status=status)
         wall = time.monotonic() - t0
         nodes.stop()
-        probes = None
-        if probe_proc is not None:
-            try:
-                probe_proc[0].wait(timeout=5.0)
-                probes = json.loads(probe_out.read_text())
-            except (OSError, ValueError):
-                probes = None
+        probes = _read_probes(probe_proc, probe_out)
         emu = tb.client().request({"cmd": "stats", "records": probes is not None}, timeout_s=10.0)
         cross.wait(timeout_s=2.0)
         cross.stop()
         result = nodes.result(wall_time_s=wall, extra={"testbed_name": tb.name})
         result.metrics = result.metrics.with_extra(**testbed_metrics(cfg, emu, probes, cross))
         if compare_offline:
-            from ..sim.offline import simulate
-
-            off = simulate(offline_equivalent(cfg)).metrics
-            rss, off_rss = result.metrics.get("rss"), off.get("rss")
-            result.metrics = result.metrics.with_extra(
-                offline_rss=off_rss,
-                rss_ratio=rss / off_rss if rss is not None and off_rss else None,
-                offline_diverged=off.get("diverged"),
-            )
+            result.metrics = result.metrics.with_extra(**offline_comparison(cfg, result.metrics))
         return result
     finally:
         try:
@@ -239,6 +212,51 @@ def run_testbed_result(
             tb.release_run(own_dir)
             if brought_up and not keep_up:
                 tb.down()
+
+
+def _bring_up(tb: Testbed, cfg: Config, keep_up: bool) -> bool:
+    """Reconfigure a testbed that is up, or bring one up; True when this run brought it up."""
+    if tb.is_up():
+        tb.client().request({"cmd": "configure", "config": config_to_dict(cfg)})
+        return False
+    tb.up(cfg, tied=not keep_up)  # a half-dead one is taken down first
+    return True
+
+
+def _start_probes(tb: Testbed, cfg: Config, rate_hz: float, out: Path, workdir: Path) -> tuple[Any, Any]:
+    argv = [
+        sys.executable, "-m", "npcs.testbed.probe",
+        "--a-netns", tb.ns("A"), "--b-netns", tb.ns("B"),
+        "--duration", repr(cfg.sim.duration_s), "--rate", repr(rate_hz),
+        "--drain", "0.8", "--out", str(out),
+    ]  # fmt: skip
+    p, rec = spawn(argv, role="probe", log=workdir / "probe.log")
+    tb.record(rec)
+    return p, rec
+
+
+def _read_probes(probe_proc: tuple[Any, Any] | None, out: Path) -> Any:
+    if probe_proc is None:
+        return None
+    try:
+        probe_proc[0].wait(timeout=5.0)
+        return json.loads(out.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def offline_comparison(cfg: Config, metrics: Any) -> dict[str, Any]:
+    """The offline run of the same config and seed (the bottleneck's delay and loss as its
+    channels) beside a testbed run: its RSS, the ratio, whether it diverged."""
+    from ..sim.offline import simulate
+
+    off = simulate(offline_equivalent(cfg), trace=False).metrics
+    rss, off_rss = metrics.get("rss"), off.get("rss")
+    return {
+        "offline_rss": off_rss,
+        "rss_ratio": rss / off_rss if rss is not None and off_rss else None,
+        "offline_diverged": off.get("diverged"),
+    }
 
 
 def run_testbed(

@@ -49,7 +49,7 @@ def _print(stats: Any, source: str, as_json: bool) -> None:
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from ..cli import ensure_out_dir
+    from ..clikit import ensure_out_dir
     from ..errors import UsageError
     from .model import write_trace
     from .stats import trace_stats

@@ -1,4 +1,8 @@
-"""``npcs reproduce``, ``npcs sweep`` and ``npcs plot``."""
+"""``npcs reproduce``, ``npcs sweep`` and ``npcs plot``: experiments run into a store, reports drawn from it.
+
+The commands compose the experiments layer (plans, runner, store) and the report; the
+experiments never import the report.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..cli import ensure_out_dir
+from ..clikit import add_config_args, ensure_out_dir
 from ..config import ConfigError, load_config, parse_override
 
 __all__ = ["register"]
@@ -77,9 +81,9 @@ def _read_meta(out: Path) -> dict[str, Any]:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from ..report.build import build_report
-    from .paper import FULL, QUICK, paper_plan
-    from .runner import execute
+    from ..experiments.paper import FULL, QUICK, paper_plan
+    from ..experiments.runner import execute
+    from .build import build_report
 
     _check_exec(args)
     scale = QUICK if args.quick else FULL
@@ -97,7 +101,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     specs = paper_plan(scale, config_path=args.config, overrides=args.overrides, arm=arm)
     rt_specs = []
     if args.realtime:
-        from .paper import RT_FULL, RT_QUICK, realtime_plan
+        from ..experiments.paper import RT_FULL, RT_QUICK, realtime_plan
 
         _check_testbed(base_cfg)
         rt_specs = realtime_plan(
@@ -144,8 +148,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     }
     _write_meta(out, {**meta, "command": command})
     from ..config import config_to_toml
-    from ..report.build import BASE_CONFIG
     from ..result import atomic_write_text
+    from .build import BASE_CONFIG
 
     atomic_write_text(out / BASE_CONFIG, config_to_toml(base_cfg))
     claims, _ = build_report(out, command=command, meta=meta, base=base_cfg)
@@ -159,7 +163,7 @@ def _open_store(out: Path, args: argparse.Namespace, kind: str, specs: list[Any]
     """The store in ``out`` for this plan: a one-line warning for skipped records, a refusal
     (exit 2) when it holds another plan unless ``--force``."""
     from ..errors import UsageError
-    from .store import PlanConflict, ResultStore
+    from ..experiments.store import PlanConflict, ResultStore
 
     try:
         store = ResultStore(out, retry=not args.no_retry)
@@ -207,8 +211,8 @@ def _check_testbed(cfg: Any) -> None:
 
 def _run_realtime(specs: list[Any], store: Any, *, progress: bool | None) -> Any:
     """The testbed runs, one after another; the testbed comes down at the end if it was down."""
+    from ..experiments.runner import execute
     from ..testbed.topology import Testbed
-    from .runner import execute
 
     tb = Testbed("npcs-tb")
     was_up = tb.is_up()
@@ -273,8 +277,8 @@ def _value_text(v: Any) -> str:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from .runner import execute
-    from .store import RunSpec
+    from ..experiments.runner import execute
+    from ..experiments.store import RunSpec
 
     _check_exec(args)
     if not args.grid:
@@ -311,7 +315,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     )  # fmt: skip
     store.write_table(specs)
     _write_meta(out, {"kind": "sweep", "grid": keys, "seeds": args.seeds, "runs": summary.line()})
-    from ..report.sweep import sweep_report
+    from .sweep import sweep_report
 
     table = sweep_report(out)
     print(_summary_line(summary, store, specs), file=sys.stderr)
@@ -322,14 +326,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from ..errors import UsageError
-    from ..report.build import build_report
+    from .build import build_report
 
     out: Path = args.dir
     if not (out / "results.parquet").is_file():
         raise UsageError(f"{out}: no results.parquet here (run npcs reproduce or npcs sweep first)")
     meta = _read_meta(out)
     if meta.get("kind") == "sweep":
-        from ..report.sweep import sweep_report
+        from .sweep import sweep_report
 
         print(sweep_report(out))
         _print_report_paths(out)
@@ -343,10 +347,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from ..cli import _add_config_args
 
     p = sub.add_parser("reproduce", help="run the paper's offline experiments and write the report")
-    _add_config_args(p)
+    add_config_args(p)
     p.add_argument("--quick", action="store_true", help="fewer seeds and points (< 2 min on 2 cores)")
     p.add_argument("--out", type=Path, default=Path("results"), help="results directory (default: ./results)")
     p.add_argument("--seeds", type=_jobs, help="seeds per point (default: 3 quick, 20 full)")
@@ -360,7 +363,7 @@ def register(sub: Any) -> None:
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("sweep", help="run your own grid of configs over several seeds")
-    _add_config_args(p)
+    add_config_args(p)
     p.add_argument(
         "--grid",
         action="append",
