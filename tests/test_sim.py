@@ -136,6 +136,22 @@ def test_divergence_stops_the_run() -> None:
     assert np.abs(r.trace["x1"] - r.trace["x1_ideal"]).max() > 1.0
 
 
+def _trace_file() -> str:
+    """A measured-looking delay trace (falling fast enough to reorder packets, with lost probes)."""
+    import tempfile
+
+    rng = np.random.default_rng(42)
+    t = np.arange(0.0, 12.0, 0.05)
+    d = 0.08 + 0.06 * np.abs(np.sin(1.3 * t)) + rng.exponential(0.01, t.size)
+    lost = rng.random(t.size) < 0.05
+    rows = "".join(f"{a:.3f},{b:.6f},{int(c)}\n" for a, b, c in zip(t, d, lost, strict=True))
+    with tempfile.NamedTemporaryFile("w", suffix=".csv", delete=False) as f:
+        f.write("send_time_s,delay_s,lost\n" + rows)
+    return f.name
+
+
+TRACE = _trace_file()
+
 ENGINE_CASES = st.fixed_dictionaries(
     {
         "sim.seed": st.integers(0, 1000),
@@ -151,15 +167,19 @@ ENGINE_CASES = st.fixed_dictionaries(
         "controller.rtt_smoothing": st.sampled_from([1.0, 0.3]),
         "controller.initial_rtt_s": st.sampled_from([0.0, 0.2]),
         "plant.variation": st.sampled_from(["none", "paper"]),
-        "network.forward.delay.kind": st.sampled_from(["constant", "sines"]),
+        "network.forward.delay.kind": st.sampled_from(["constant", "sines", "trace"]),
         "network.feedback.delay.variation_s": st.sampled_from([0.05, 0.2]),
-        "network.forward.delay.base_s": st.sampled_from([0.0, 0.05, 0.15]),
+        "network.forward.delay.base_s": st.sampled_from([0.0, 0.05, 0.15, 0.3]),
+        # 0.3 s of variation at 0.3 s makes d(t) fall faster than 1 s/s: packets overtake
+        "network.forward.delay.variation_s": st.sampled_from([0.1, 0.3]),
         "network.forward.loss.kind": st.sampled_from(["none", "bernoulli", "gilbert"]),
         "network.forward.loss.rate": st.sampled_from([0.0, 0.3]),
         "network.feedback.loss.kind": st.sampled_from(["none", "bernoulli", "gilbert"]),
         "network.feedback.loss.rate": st.sampled_from([0.0, 0.2]),
         "network.forward.rate_bps": st.sampled_from([None, 20_000.0]),
         "network.forward.queue_bytes": st.sampled_from([None, 600]),
+        "network.feedback.rate_bps": st.sampled_from([None, 12_000.0]),
+        "network.feedback.queue_bytes": st.sampled_from([None, 300]),
         "compensator.brake_timeout_s": st.sampled_from([None, 0.05]),
     }
 )
@@ -169,9 +189,19 @@ ENGINE_CASES = st.fixed_dictionaries(
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 def test_compiled_engine_equals_object_engine(case: dict[str, object]) -> None:
     overrides = ["sim.duration_s=8", "sim.eval_start_s=1"]
+    if case["network.forward.delay.kind"] == "trace":
+        overrides.append(f"network.forward.delay.path={TRACE}")
     for k, v in case.items():
         if k.endswith("loss.rate") and case[k.replace("rate", "kind")] == "none":
             continue  # a rate without a loss kind is refused
+        if k.endswith("queue_bytes") and case[k.replace("queue_bytes", "rate_bps")] is None:
+            continue  # a queue needs a link rate
+        if (
+            case["network.forward.delay.kind"] == "trace"
+            and k.startswith("network.forward.delay.")
+            and k != ("network.forward.delay.kind")
+        ):
+            continue  # a trace has no base or variation
         if v is None:
             overrides.append(f"{k}=null")
         elif isinstance(v, bool):
@@ -186,6 +216,27 @@ def test_compiled_engine_equals_object_engine(case: dict[str, object]) -> None:
     for key, value in a.metrics.items():
         if key != "wall_time_s":
             assert b.metrics[key] == value, key
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        [],
+        ["network.forward.delay.netem=60ms 20ms 25% distribution paretonormal", "network.feedback.loss.kind=gemodel",
+         "network.feedback.loss.p=0.02", "network.feedback.loss.r=0.25"],
+        ["controller.estimator_baseline_ticks=25", "network.feedback.loss.kind=gilbert", "network.feedback.loss.rate=0.2"],
+    ],
+)  # fmt: skip
+def test_engines_agree_over_a_long_run(extra: list[str]) -> None:
+    # five minutes: chunk boundaries, the reference window moving, the in-flight pools growing
+    a = simulate(make_cfg("sim.duration_s=300", "sim.engine=objects", *extra))
+    b = simulate(make_cfg("sim.duration_s=300", "sim.engine=compiled", *extra))
+    assert a.trace["t"].size == b.trace["t"].size == 37_500
+    for name in a.trace:
+        assert np.array_equal(a.trace[name], b.trace[name], equal_nan=True), name
+    assert {k: v for k, v in a.metrics.items() if k != "wall_time_s"} == {
+        k: v for k, v in b.metrics.items() if k != "wall_time_s"
+    }
 
 
 def test_predictor_close_to_ideal_and_long_baseline_survives_velocity_noise() -> None:
