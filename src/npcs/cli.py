@@ -15,6 +15,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+# the command line uses no pydantic plugins: skip their entry-point scan (a library user's
+# process is left alone; this is set only when the ``npcs`` command runs)
+os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
+
 from .clikit import Parser, add_config_args, ensure_out_dir, load_args_config, print_summary
 from .errors import UsageError
 

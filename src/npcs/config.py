@@ -7,9 +7,7 @@ with independent phases, and no loss.
 
 from __future__ import annotations
 
-import difflib
 import json
-import tomllib
 import types
 import typing
 from pathlib import Path
@@ -675,6 +673,8 @@ def did_you_mean(loc: tuple[Any, ...], root: type[BaseModel] | None = None) -> s
     name = str(loc[-1])
     parent = _model_at(root, loc[:-1])
     prefix = "".join(f"{p}." for p in loc[:-1])
+    import difflib  # only on the error path
+
     if parent is not None:
         close = difflib.get_close_matches(name, list(parent.model_fields), n=1, cutoff=0.6)
         if close:
@@ -749,6 +749,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not key or any(not p for p in parts):
         raise ConfigError(f"--set {text!r}: empty key")
     raw = raw.strip()
+    import tomllib
+
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
@@ -785,6 +787,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         p = Path(path)
         if not p.is_file():
             raise ConfigError(f"config file not found: {p}")
+        import tomllib
+
         try:
             data = tomllib.loads(p.read_text(encoding="utf-8"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:

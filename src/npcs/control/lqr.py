@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+import json
 import math
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -45,29 +49,80 @@ def axis_lqr_gain(
 ) -> NDArray[np.float64]:
     """The gain of one axis, ``x1' = x2, x2' = theta1 u + theta2 x2``, Q = diag(q1, q2), R = r.
 
-    The 2 x 2 Riccati equation solved in closed form (tests hold it to scipy's and
-    python-control's solvers): with ``p12 = sqrt(q1 r) / theta1``,
-
-        K1 = sqrt(q1 / r),    K2 = (theta2 + sqrt(theta2^2 + theta1^2 (2 p12 + q2) / r)) / theta1.
-
     For the paper's weights Q = diag(1, 0.5), R = 0.1 and the nominal model this is
-    K = [3.1623, 3.3652]. Non-finite entries mean the weights have no usable solution
-    (q = 1e308 overflows, r = 5e-324 divides by almost nothing).
+    K = [3.1623, 3.3652] (scipy's Riccati solver; tests hold it to python-control's and to the
+    closed form K1 = sqrt(q1/r), K2 = sqrt(q2/r + 2 sqrt(q1/r))). Each solution is kept in a
+    small file cache (see :func:`_gain`), so a run does not import scipy to get its gain.
+    Non-finite entries mean the weights have no usable solution (q = 1e308, r = 5e-324).
 
     Returns
     -------
     ndarray, shape (2,)
     """
-    t1, t2 = float(theta[0]), float(theta[1])
-    q1, q2, r_ = float(q[0]), float(q[1]), float(r)
-    if not (t1 > 0.0 and r_ > 0.0 and q1 >= 0.0 and q2 >= 0.0):
-        raise ValueError("the axis LQR needs theta1 > 0, r > 0 and q >= 0")
-    with np.errstate(all="ignore"):
-        k1 = math.sqrt(q1 / r_) if q1 / r_ < math.inf else math.inf
-        p12 = math.sqrt(q1 * r_) / t1
-        inner = t2 * t2 + t1 * t1 * (2.0 * p12 + q2) / r_
-        k2 = (t2 + math.sqrt(inner)) / t1 if inner < math.inf else math.inf
-    return np.array([k1, k2])
+    key = (float(q[0]), float(q[1]), float(r), float(theta[0]), float(theta[1]))
+    return np.array(_gain(key))
+
+
+_CACHE_FILE = "lqr-gains.json"
+
+
+def _cache_path() -> Path | None:
+    base = os.environ.get("NPCS_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "npcs"
+    )
+    return Path(base) / _CACHE_FILE if base else None
+
+
+@functools.lru_cache(maxsize=1)
+def _disk() -> dict[str, list[float]]:
+    path = _cache_path()
+    try:
+        data = json.loads(path.read_text(encoding="utf-8")) if path is not None else {}
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+@functools.lru_cache(maxsize=4096)
+def _gain(key: tuple[float, float, float, float, float]) -> tuple[float, float]:
+    """scipy's solution for ``key`` = (q1, q2, r, theta1, theta2), from the file cache when it
+    holds it (keyed by scipy's version too: the same solver, the same bits)."""
+    import scipy
+
+    name = f"{scipy.__version__}|{key!r}"
+    hit = _disk().get(name)
+    if isinstance(hit, list) and len(hit) == 2:
+        return float(hit[0]), float(hit[1])
+    q1, q2, r, t1, t2 = key
+    try:
+        with np.errstate(all="ignore"):
+            k = lqr_gain([[0.0, 1.0], [0.0, t2]], [0.0, t1], np.diag([q1, q2]), [[r]])[0]
+    except (np.linalg.LinAlgError, ValueError, OverflowError, ZeroDivisionError):
+        return math.inf, math.inf
+    value = (float(k[0]), float(k[1]))
+    if all(math.isfinite(v) for v in value):
+        _remember(name, value)
+    return value
+
+
+def _remember(name: str, value: tuple[float, float]) -> None:
+    """Add one solution to the file cache (atomically; a cache that cannot be written is skipped)."""
+    path = _cache_path()
+    if path is None:
+        return
+    data = dict(_disk())
+    data[name] = list(value)
+    if len(data) > 4096:  # keep it small: the newest solutions
+        data = dict(list(data.items())[-4096:])
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(data), encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError:
+        return
+    _disk().clear()
+    _disk().update(data)
 
 
 def delay_margin_s(gain: ArrayLike, theta: tuple[float, float, float] = (1.0, 0.0, 0.0)) -> float:
