@@ -222,3 +222,22 @@ def test_netem_channels_run_deterministically_and_alike_on_both_engines() -> Non
     assert m["mean_feedback_delay_s"] == pytest.approx(0.04, abs=0.003)  # uniform +-10 ms around 40 ms
     c = simulate(load_config(None, [*sets, "sim.seed=1"]))
     assert not np.array_equal(a.trace["feedback_delay"], c.trace["feedback_delay"], equal_nan=True)
+
+
+def test_a_netem_channel_is_ready_before_its_first_packet() -> None:
+    # the relay's real-time loop must not import scipy at its first datagram (it held the
+    # first packets of a run for 0.8 s): the channel draws its first block when built
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from npcs.config import load_config\n"
+        "from npcs.network.channel import make_channels\n"
+        "cfg = load_config(None, ['network.feedback.delay.netem=30ms 5ms 25% distribution normal'])\n"
+        "fw, fb = make_channels(cfg)\n"
+        "print('scipy.signal' in sys.modules, 'scipy.special' in sys.modules)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["True", "True"]

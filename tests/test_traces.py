@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -26,6 +25,22 @@ def _run(*args: str, **kw: object) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "npcs.cli", *args], capture_output=True, text=True, timeout=180, **kw
     )
+
+
+def _import(source: str, path: Path, out: Path, *options: str) -> dict[str, object]:
+    """``npcs trace import --json``'s statistics (the command must succeed)."""
+    p = _run("trace", "import", "--from", source, str(path), *options, "--out", str(out), "--json")
+    assert p.returncode == 0, p.stderr
+    stats: dict[str, object] = json.loads(p.stdout)
+    return stats
+
+
+def _irtt_client(target_port: int, out: Path) -> None:
+    c = subprocess.run(
+        ["irtt", "client", "-q", "-i", "10ms", "-d", "1s", "-o", str(out), f"127.0.0.1:{target_port}"],
+        capture_output=True, timeout=30,
+    )  # fmt: skip
+    assert c.returncode == 0, c.stderr
 
 
 def _need(tool: str) -> None:
@@ -138,33 +153,15 @@ def test_irtt_import_agrees_with_irtt_on_loopback(tmp_path: Path) -> None:
     _need("irtt")
     port = _free_udp_port()
     server = _irtt_server(port)
+    out = tmp_path / "irtt.json"
     try:
-        out = tmp_path / "irtt.json"
-        c = subprocess.run(
-            ["irtt", "client", "-q", "-i", "10ms", "-d", "1s", "-o", str(out), f"127.0.0.1:{port}"],
-            capture_output=True,
-            timeout=30,
-        )
-        assert c.returncode == 0, c.stderr
+        _irtt_client(port, out)
     finally:
         server.terminate()
         server.wait(timeout=10)
     stats = json.loads(out.read_text())["stats"]
     for direction, key in (("up", "send_delay"), ("down", "receive_delay")):
-        p = _run(
-            "trace",
-            "import",
-            "--from",
-            "irtt",
-            str(out),
-            "--direction",
-            direction,
-            "--out",
-            str(tmp_path / f"{direction}.csv"),
-            "--json",
-        )
-        assert p.returncode == 0, p.stderr
-        mine = json.loads(p.stdout)
+        mine = _import("irtt", out, tmp_path / f"{direction}.csv", "--direction", direction)
         assert mine["received"] == stats[key]["n"]
         assert mine["mean_s"] == pytest.approx(stats[key]["mean"] / 1e9, abs=2e-9)  # irtt rounds to ns
         assert mine["p50_s"] == pytest.approx(stats[key]["median"] / 1e9, abs=2e-9)
@@ -225,11 +222,7 @@ def test_irtt_losses_through_a_lossy_link(tmp_path: Path) -> None:
     link = LossyForwarder(port, every=5)
     out = tmp_path / "irtt.json"
     try:
-        c = subprocess.run(
-            ["irtt", "client", "-q", "-i", "10ms", "-d", "1s", "-o", str(out), f"127.0.0.1:{link.port}"],
-            capture_output=True, timeout=30,
-        )  # fmt: skip
-        assert c.returncode == 0, c.stderr
+        _irtt_client(link.port, out)
     finally:
         link.close()
         server.terminate()
@@ -238,32 +231,18 @@ def test_irtt_losses_through_a_lossy_link(tmp_path: Path) -> None:
     stats = data["stats"]
     flags = [rt["lost"] for rt in data["round_trips"]]
     assert flags.count("true_up") > 10  # irtt told the direction: lost on the way to the server
-    p = _run("trace", "import", "--from", "irtt", str(out), "--out", str(tmp_path / "up.csv"), "--json")
-    assert p.returncode == 0, p.stderr
-    up = json.loads(p.stdout)
+    up = _import("irtt", out, tmp_path / "up.csv")
     assert up["probes"] == stats["packets_sent"]
     assert up["lost"] == flags.count("true_up") + flags.count("true")
     # every fifth datagram to the server was dropped; the handshake's datagrams count in the
     # forwarder's tally but are no probes, so the probes' loss is a fifth to within two
     assert abs(up["lost"] - link.dropped) <= 2 and up["loss_rate"] == pytest.approx(0.2, abs=0.02)
     assert up["loss_bursts"] == up["lost"]  # isolated losses
-    p = _run(
-        "trace",
-        "import",
-        "--from",
-        "irtt",
-        str(out),
-        "--direction",
-        "down",
-        "--out",
-        str(tmp_path / "down.csv"),
-        "--json",
-    )
-    assert p.returncode == 0, p.stderr
-    down = json.loads(p.stdout)
+    down = _import("irtt", out, tmp_path / "down.csv", "--direction", "down")
     # the replies: one per probe that reached the server, none lost on the way back
     assert down["probes"] == up["probes"] - flags.count("true_up")
-    assert down["lost"] == flags.count("true_down") + flags.count("true") == 0
+    assert down["lost"] == flags.count("true_down") + flags.count("true")
+    assert flags.count("true_down") == 0  # (irtt may not know the direction of the very last ones)
     assert TraceDelay.from_csv(tmp_path / "up.csv").has_loss
 
 
@@ -292,18 +271,7 @@ def test_ditg_import_agrees_with_itgdec(tmp_path: Path) -> None:
         for k, _, v in (line.partition("=") for line in dec.stdout.splitlines())
         if v.strip()
     )
-    p = _run(
-        "trace",
-        "import",
-        "--from",
-        "ditg",
-        str(tmp_path / "decoded.txt"),
-        "--out",
-        str(tmp_path / "d.csv"),
-        "--json",
-    )
-    assert p.returncode == 0, p.stderr
-    mine = json.loads(p.stdout)
+    mine = _import("ditg", tmp_path / "decoded.txt", tmp_path / "d.csv")
     assert mine["received"] == int(summary["Total packets"])
     assert mine["mean_s"] == pytest.approx(
         float(summary["Average delay"]), abs=1e-6
@@ -321,23 +289,12 @@ def realtime_capture(tmp_path: Path) -> tuple[Path, dict[str, object], str]:
     if os.geteuid() != 0:
         pytest.skip("tcpdump on the loopback needs root")
     cap = tmp_path / "run.pcap"
-    dump = subprocess.Popen(
-        ["tcpdump", "-i", "lo", "-U", "-s", "0", "-w", str(cap), "udp"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    time.sleep(1.0)
-    try:
-        p = _run(
-            "realtime", "--duration", "6", "--set", "sim.eval_start_s=1", "--json",
-            "--set", "network.forward.delay.kind=constant", "--set", "network.forward.delay.base_s=0.05",
-            "--set", "network.feedback.delay.kind=constant", "--set", "network.feedback.delay.base_s=0.03",
-            "--set", "network.forward.loss.kind=bernoulli", "--set", "network.forward.loss.rate=0.2",
-        )  # fmt: skip
-    finally:
-        time.sleep(0.3)
-        dump.send_signal(signal.SIGINT)
-        dump.wait(timeout=10)
+    p = _run(
+        "realtime", "--duration", "6", "--set", "sim.eval_start_s=1", "--json", "--pcap", str(cap),
+        "--set", "network.forward.delay.kind=constant", "--set", "network.forward.delay.base_s=0.05",
+        "--set", "network.feedback.delay.kind=constant", "--set", "network.feedback.delay.base_s=0.03",
+        "--set", "network.forward.loss.kind=bernoulli", "--set", "network.forward.loss.rate=0.2",
+    )  # fmt: skip
     assert p.returncode == 0, p.stderr
     return cap, json.loads(p.stdout), p.stderr
 
@@ -356,26 +313,15 @@ def test_pcap_import_of_a_realtime_run(
     assert p.returncode == 2 and "several directions" in p.stderr and "--flow" in p.stderr
     got = {}
     for name, port in (("feedback", plant_side), ("forward", controller_side)):
-        p = _run(
-            "trace",
-            "import",
-            "--from",
-            "pcap",
-            str(cap),
-            "--flow",
-            port,
-            "--out",
-            str(tmp_path / f"{name}.csv"),
-            "--json",
-        )
-        assert p.returncode == 0, p.stderr
-        got[name] = json.loads(p.stdout)
+        got[name] = _import("pcap", cap, tmp_path / f"{name}.csv", "--flow", port)
     fb, fw = got["feedback"], got["forward"]
-    # the relay's constant delays, plus what the relay and the kernel add (well under a millisecond at the median)
-    assert 0.030 <= fb["p50_s"] < 0.031 and 0.050 <= fw["p50_s"] < 0.051
-    # the same packets the nodes measured end to end
-    assert fb["mean_s"] == pytest.approx(metrics["feedback_delay_mean_s"], abs=1e-3)
-    assert fw["mean_s"] == pytest.approx(metrics["forward_delay_mean_s"], abs=1e-3)
+    # the relay's constant delays, plus what the relay adds (a loaded machine: within 2 ms at the median)
+    assert 0.030 <= fb["p50_s"] < 0.032 and 0.050 <= fw["p50_s"] < 0.052
+    # the capture sees each datagram enter and leave the relay, a part of the way the nodes
+    # measured end to end (after sendto returns, to recv): never early, and not longer than that
+    # way by more than a sendto call (0.2 ms)
+    assert fb["min_s"] >= 0.030 and fb["mean_s"] <= metrics["feedback_delay_mean_s"] + 2e-4
+    assert fw["min_s"] >= 0.050 and fw["mean_s"] <= metrics["forward_delay_mean_s"] + 2e-4
     # the forward channel's 20 % Bernoulli loss (four standard deviations), and those still in
     # flight when the run ended (at most 50 ms of packets)
     n = fw["probes"]

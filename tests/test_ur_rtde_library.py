@@ -8,6 +8,7 @@ ur_rtde's ``RTDEReceiveInterface`` and ``RTDEControlInterface`` connect, unmodif
 from __future__ import annotations
 
 import ast
+import contextlib
 import inspect
 import json
 import re
@@ -37,6 +38,29 @@ rtde_receive = pytest.importorskip("rtde_receive", reason="ur_rtde is not instal
 from npcs.plants.ur_controller import ControllerProcess  # noqa: E402
 
 HOST = "127.0.0.1"
+"""The address of the end-to-end run, as a user would give it."""
+
+
+def _own_loopback() -> str:
+    """A loopback address of this test run's own (the controller's ports are fixed, so two
+    test runs on one machine would collide on one address)."""
+    import random
+
+    r = random.Random()
+    return f"127.{r.randint(64, 127)}.{r.randint(0, 255)}.{r.randint(1, 254)}"
+
+
+@contextlib.contextmanager
+def _machine_lock(host: str) -> Iterator[None]:
+    """One controller on ``host`` at a time across this machine's test runs."""
+    import fcntl
+
+    with open(f"/tmp/npcs-ur-controller-{host}.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 # ---------------------------------------------------------------------- the adapter's calls
@@ -146,22 +170,28 @@ def test_field_types_follow_the_rtde_guide() -> None:
 
 
 @pytest.fixture
-def controller() -> Iterator[ControllerProcess]:
-    cfg = load_config(None, ["plant.kind=ur5_rtde", f"plant.ur.host={HOST}"])
-    try:
-        ctl = ControllerProcess(cfg, HOST).start()
-    except OSError as err:
-        pytest.fail(f"the simulated controller cannot serve on {HOST}: {err}")
-    yield ctl
-    ctl.stop()
+def host(request: pytest.FixtureRequest) -> str:
+    return HOST if request.node.name.startswith("test_npcs_realtime") else _own_loopback()
 
 
-def _interfaces() -> tuple[Any, Any]:
-    return rtde_control.RTDEControlInterface(HOST, 125.0), rtde_receive.RTDEReceiveInterface(HOST, 125.0)
+@pytest.fixture
+def controller(host: str) -> Iterator[ControllerProcess]:
+    cfg = load_config(None, ["plant.kind=ur5_rtde", f"plant.ur.host={host}"])
+    with _machine_lock(host):
+        try:
+            ctl = ControllerProcess(cfg, host).start()
+        except OSError as err:
+            pytest.fail(f"the simulated controller cannot serve on {host}: {err}")
+        yield ctl
+        ctl.stop()
 
 
-def test_speedl_moves_the_arm_at_the_commanded_speed(controller: ControllerProcess) -> None:
-    control, receive = _interfaces()
+def _interfaces(host: str) -> tuple[Any, Any]:
+    return rtde_control.RTDEControlInterface(host, 125.0), rtde_receive.RTDEReceiveInterface(host, 125.0)
+
+
+def test_speedl_moves_the_arm_at_the_commanded_speed(controller: ControllerProcess, host: str) -> None:
+    control, receive = _interfaces(host)
     try:
         assert control.isConnected() and receive.isConnected() and control.isProgramRunning()
         p0 = np.array(receive.getActualTCPPose()[:3])
@@ -190,8 +220,8 @@ def test_speedl_moves_the_arm_at_the_commanded_speed(controller: ControllerProce
         receive.disconnect()
 
 
-def test_a_missed_watchdog_kick_stops_the_program(controller: ControllerProcess) -> None:
-    control, receive = _interfaces()
+def test_a_missed_watchdog_kick_stops_the_program(controller: ControllerProcess, host: str) -> None:
+    control, receive = _interfaces(host)
     try:
         assert control.setWatchdog(25.0)
         for _ in range(50):
@@ -209,8 +239,8 @@ def test_a_missed_watchdog_kick_stops_the_program(controller: ControllerProcess)
         receive.disconnect()
 
 
-def test_the_adapter_runs_on_ur_rtde(controller: ControllerProcess) -> None:
-    cfg = load_config(None, ["plant.kind=ur5_rtde", f"plant.ur.host={HOST}"])
+def test_the_adapter_runs_on_ur_rtde(controller: ControllerProcess, host: str) -> None:
+    cfg = load_config(None, ["plant.kind=ur5_rtde", f"plant.ur.host={host}"])
     plant, _, reference = adapter_module.make_rtde_plants(cfg, 200)
     assert isinstance(plant, adapter_module.RTDEPlant)
     try:
@@ -256,10 +286,10 @@ def test_npcs_realtime_against_the_simulated_controller(controller: ControllerPr
 
 
 def test_the_robot_tool_moves_the_arm_to_the_start_over_ur_rtde(
-    controller: ControllerProcess, capsys: pytest.CaptureFixture[str]
+    controller: ControllerProcess, host: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     # the tool's start point is 2 cm above where the controller's arm stands
-    args = ["--host", HOST, "--set", "plant.ur.start_offset_m=[0, 0, 0.02]"]
+    args = ["--host", host, "--set", "plant.ur.start_offset_m=[0, 0, 0.02]"]
     before = np.array(controller.status()["tcp_position"])
     assert adapter_module.main([*args, "--move-to-start", "--yes", "--speed", "0.1"]) == 0
     out = capsys.readouterr().out

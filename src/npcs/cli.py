@@ -164,6 +164,7 @@ def _extra_commands() -> list[Callable[[Any], None]]:
         "npcs.testbed.cli",
         "npcs.traces.cli",
         "npcs.export",
+        "npcs.wireshark.cli",
     ):
         try:
             m = importlib.import_module(mod)

@@ -310,11 +310,19 @@ class NetemDelay(DelayFunction):
         if spec.distribution == "table" and self._table is None:
             raise NetemError("distribution table needs a file")
         self._last: float | None = None
+        # the first block now, not in a real-time loop's first packet (the first draw imports scipy)
+        self._first: FloatArray | None = self._draw()
 
-    def block(self) -> FloatArray:
-        """The next 4096 packets' delays [s]."""
+    def _draw(self) -> FloatArray:
         d, self._last = sample_delays(self.spec, self._rng, _BLOCK, table=self._table, last_u=self._last)
         return d
+
+    def block(self) -> FloatArray:
+        """The next 4096 packets' delays [s] (the channel rule asks as it runs out)."""
+        if self._first is not None:
+            d, self._first = self._first, None
+            return d
+        return self._draw()
 
     def channel_kwargs(self) -> dict[str, Any]:
         from ..rules import DELAY_KINDS

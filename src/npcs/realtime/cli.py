@@ -64,6 +64,9 @@ def register(sub: Any) -> None:
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--out", type=Path, help="write config, metrics and the per-tick trace here")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument(
+        "--pcap", type=Path, metavar="FILE", help="capture the run's datagrams into FILE (tcpdump)"
+    )
     p.set_defaults(func=cmd_realtime)
 
     p = sub.add_parser("keygen", help="make a pre-shared key for the real-time nodes")
@@ -399,20 +402,60 @@ def format_controller_summary(summary: dict[str, Any]) -> str:
         return "n/a" if v is None else f"{v * 1e3:.3f}"
 
     rejected = {k: v for k, v in summary.get("packets_rejected", {}).items() if v}
-    lines = [
-        f"state packets            {summary['state_packets_valid']} valid received",
-        f"control packets          {summary['control_packets_sent']} sent, {summary['control_bytes']} bytes"
-        + (f", {summary['send_errors']} send errors" if summary.get("send_errors") else ""),
-        f"compute time p50/p99/max {ms(summary.get('compute_time_p50_s'))} / "
-        f"{ms(summary.get('compute_time_p99_s'))} / {ms(summary.get('compute_time_max_s'))} ms",
-        f"sessions                 {summary.get('sessions', 0)}",
-        f"old states unanswered   {summary.get('old_states', 0)}",
-        f"horizon overruns         {summary.get('horizon_overruns', 0)}",
-        "rejected                 " + (", ".join(f"{k} {v}" for k, v in rejected.items()) or "none"),
+    sent = f"{summary['control_packets_sent']} sent, {summary['control_bytes']} bytes"
+    if summary.get("send_errors"):
+        sent += f", {summary['send_errors']} send errors"
+    rows = [
+        ("state packets", f"{summary['state_packets_valid']} valid received"),
+        ("control packets", sent),
+        (
+            "compute time p50/p99/max",
+            f"{ms(summary.get('compute_time_p50_s'))} / {ms(summary.get('compute_time_p99_s'))} / "
+            f"{ms(summary.get('compute_time_max_s'))} ms",
+        ),
+        ("sessions", str(summary.get("sessions", 0))),
+        ("old states unanswered", str(summary.get("old_states", 0))),
+        ("horizon overruns", str(summary.get("horizon_overruns", 0))),
+        ("rejected", ", ".join(f"{k} {v}" for k, v in rejected.items()) or "none"),
     ]
     if summary.get("log_overflow"):
-        lines.append(f"log overflow             {summary['log_overflow']} rows not kept")
-    return "\n".join(lines)
+        rows.append(("log overflow", f"{summary['log_overflow']} rows not kept"))
+    return "\n".join(f"{label:<25}{value}" for label, value in rows)
+
+
+def _start_capture(path: Path | None) -> Any:
+    """tcpdump on the loopback, started before the nodes pick their ports (None: no --pcap)."""
+    if path is None:
+        return None
+    from ..wireshark.capture import PacketCapture, capture_problem
+
+    problem = capture_problem()
+    if problem is not None:
+        raise UsageError(problem)
+    ensure_out_dir(path.parent if str(path.parent) else Path("."), option="--pcap")
+    tmp = path.with_name(f".{path.name}.all.tmp")
+    return PacketCapture(tmp, interface="lo", bpf="udp and host 127.0.0.1").start()
+
+
+def _run_ports(run: Any) -> list[int]:
+    addrs = [run.plant_address, run.controller_address]
+    if run.relay is not None:
+        addrs += [run.relay.plant_side_address, run.relay.controller_side_address]
+    return [int(a[1]) for a in addrs if a is not None]
+
+
+def _finish_capture(capture: Any, path: Path | None, ports: list[int]) -> None:
+    """Stop the capture and keep the run's datagrams only (the run's ports) in ``path``."""
+    if capture is None or path is None:
+        return
+    from ..wireshark.capture import keep_ports
+
+    capture.stop()
+    try:
+        n = keep_ports(capture.path, path, ports) if ports else 0
+    finally:
+        capture.path.unlink(missing_ok=True)
+    print(f"npcs realtime: wrote {path} ({n} datagrams)", file=sys.stderr)
 
 
 def _announce(run: Any) -> None:
@@ -435,14 +478,22 @@ def cmd_realtime(args: argparse.Namespace) -> int:
     cfg = _config(args)
     key = _key(args, required=False)
     ensure_out_dir(args.out)
+    capture = _start_capture(args.pcap)
     live = _LiveLine(not args.quiet)
+    ports: list[int] = []
+
+    def on_start(r: Any) -> None:
+        ports.extend(_run_ports(r))
+        if not args.quiet:
+            _announce(r)
+
     run = LoopbackRun(
         cfg,
         key=key,
         insecure=args.insecure,
         cipher=args.cipher,
         status=(lambda s: live.show(format_status(s))) if live.enabled else None,
-        on_start=None if args.quiet else _announce,
+        on_start=on_start,
     )
     # SIGTERM and SIGHUP stop the run like Ctrl-C: children stopped, partial result kept
     # (SIGINT too, explicitly: started with SIGINT ignored, Ctrl-C would do nothing)
@@ -456,6 +507,7 @@ def cmd_realtime(args: argparse.Namespace) -> int:
         live.clear()
         for s, h in previous.items():
             signal.signal(s, h)
+        _finish_capture(capture, args.pcap, ports)
     _emit(args, result)
     if run.interrupted:
         print("npcs realtime: interrupted", file=sys.stderr)

@@ -66,6 +66,12 @@ def register(sub: Any) -> None:
     run.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     run.add_argument("--out", type=Path, help="write config, metrics and the per-tick trace here")
     run.add_argument("--quiet", action="store_true", help="no live status line")
+    run.add_argument(
+        "--pcap",
+        type=Path,
+        metavar="FILE",
+        help="capture the UDP datagrams at the plant (A) and controller (B) into FILE",
+    )
     run.set_defaults(func=cmd_run)
 
 
@@ -227,6 +233,50 @@ def _print_run(m: dict[str, Any]) -> None:
         )
 
 
+def _start_captures(args: argparse.Namespace, tb: Any, cfg: Any) -> tuple[list[Any], bool]:
+    """With --pcap: the testbed up (so its namespaces exist), tcpdump in A and in B."""
+    if args.pcap is None:
+        return [], False
+    from ..cli import ensure_out_dir
+    from ..wireshark.capture import PacketCapture, capture_problem
+
+    problem = capture_problem()
+    if problem is not None:
+        raise UsageError(problem)
+    ensure_out_dir(args.pcap.parent if str(args.pcap.parent) else Path("."), option="--pcap")
+    brought_up = not tb.is_up()
+    if brought_up:
+        tb.up(cfg)
+    captures = []
+    try:
+        for host in "AB":
+            tmp = args.pcap.with_name(f".{args.pcap.name}.{host}.tmp")
+            captures.append(PacketCapture(tmp, interface="any", bpf="udp", netns=tb.ns(host)).start())
+    except BaseException:
+        for c in captures:
+            c.stop()
+            c.path.unlink(missing_ok=True)
+        if brought_up:
+            tb.down()
+        raise
+    return captures, brought_up
+
+
+def _finish_captures(captures: list[Any], path: Path | None) -> None:
+    if not captures or path is None:
+        return
+    from ..wireshark.capture import merge
+
+    for c in captures:
+        c.stop()
+    try:
+        n = merge([c.path for c in captures], path)
+    finally:
+        for c in captures:
+            c.path.unlink(missing_ok=True)
+    print(f"npcs testbed: wrote {path} ({n} packets, captured at A and B)", file=sys.stderr)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from ..config import load_config
     from ..result import json_ready, write_run
@@ -239,6 +289,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides.append(f"testbed.cross.load={args.cross_load!r}")
     cfg = load_config(args.config, overrides)
     tb = _testbed(args)
+    from ..cli import ensure_out_dir
+
+    ensure_out_dir(args.out)
     live = sys.stderr.isatty() and not args.quiet and not args.json
 
     def show(s: dict[str, Any]) -> None:
@@ -249,11 +302,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         sys.stderr.flush()
 
     with _stop_signals():
+        captures, brought_up = _start_captures(args, tb, cfg)
         try:
             result = run_testbed_result(
                 cfg,
                 name=tb.name,
-                keep_up=args.keep_up,
+                keep_up=args.keep_up or bool(captures),
                 warmup_s=args.warmup,
                 probe_rate_hz=args.probe_rate,
                 compare_offline=not args.no_offline,
@@ -262,6 +316,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         finally:
             if live:
                 sys.stderr.write("\r\x1b[K")
+            _finish_captures(captures, args.pcap)
+            if brought_up and not args.keep_up:
+                tb.down()
     if args.out is not None:
         write_run(result, args.out)
     metrics = json_ready(result.metrics)
