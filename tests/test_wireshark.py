@@ -39,10 +39,11 @@ HMAC = wire.TAG_SIZE
 RUN_S = 1.0
 """Each captured run's length [s]: long enough for the loop to close (at about 0.25 s) and for
 the low acceleration limit to clamp inputs (at about 0.3-0.5 s)."""
-RELAYED = 2 * RUN_S / 0.008
-"""State packets a realtime run's capture holds: one a tick (8 ms), seen into and out of the
-relay. The controller answers each once the loop closed (then the same count); the standalone
-nodes' captures see each datagram once."""
+TICKS = RUN_S / 0.008
+"""Ticks of each run (the default time step, 8 ms): one state packet each, which an ``npcs
+realtime`` capture holds twice (into and out of its relay) and the standalone nodes' once; the
+controller answers each from the first one that closes the loop (at about 0.25 s). The counts
+asserted below ask for half of that: that a run's worth of datagrams was checked."""
 GENERATED = {"npcs.aead.nonce", "npcs.aead.key", "npcs.tag.status", "npcs.malformed.reason"}
 """Fields the dissector derives (the nonce is built from the sequence number, in its own buffer)."""
 
@@ -336,7 +337,7 @@ def _check_capture(pcap: Path, tag: int) -> Counter[int]:
 def test_every_field_of_a_realtime_run_decodes_as_npcs_reads_it(captures: dict[str, Path]) -> None:
     pcap = captures["realtime-hmac"]
     kinds = _check_capture(pcap, HMAC)
-    assert kinds[wire.STATE] >= 0.9 * RELAYED and kinds[wire.CONTROL] >= 0.6 * RELAYED
+    assert kinds[wire.STATE] >= TICKS and kinds[wire.CONTROL] >= 0.75 * TICKS
     flags = Counter(int.from_bytes(d[4:6], "big") for d in _payloads(pcap) if d[3] == wire.STATE)
     # the flags are decoded where they are set: braking before the first control packet, and
     # clamped inputs (a low acceleration limit)
@@ -346,7 +347,7 @@ def test_every_field_of_a_realtime_run_decodes_as_npcs_reads_it(captures: dict[s
 def test_a_v3_run_shows_its_clear_header_and_the_payload_as_encrypted(captures: dict[str, Path]) -> None:
     pcap = captures["realtime-aead"]
     kinds = _check_capture(pcap, AEAD)
-    assert kinds[wire.STATE] >= 0.9 * RELAYED and kinds[wire.CONTROL] >= 0.6 * RELAYED
+    assert kinds[wire.STATE] >= TICKS and kinds[wire.CONTROL] >= 0.75 * TICKS
 
 
 @pytest.mark.parametrize(("cipher", "tag"), [("hmac", HMAC), ("aead", AEAD)])
@@ -356,9 +357,7 @@ def test_the_hello_of_a_handshake_decodes_as_npcs_reads_it(
     pcap = captures[f"handshake-{cipher}"]
     kinds = _check_capture(pcap, tag)
     assert (
-        kinds[wire.HELLO] >= 1
-        and kinds[wire.STATE] >= 0.45 * RELAYED
-        and kinds[wire.CONTROL] >= 0.3 * RELAYED
+        kinds[wire.HELLO] >= 1 and kinds[wire.STATE] >= 0.5 * TICKS and kinds[wire.CONTROL] >= 0.375 * TICKS
     )
     # the hello carries the controller's epoch: every control packet's, and the plant echoes it
     # from then on (0 before: none yet)

@@ -18,10 +18,12 @@
 -- A datagram that an npcs receiver refuses for its form is flagged as malformed, with the
 -- codec's reason (npcs.malformed.reason), in the codec's order (npcs.network.wire): first the
 -- checks before the tag (scan: short, magic, version, length, type), then the payload's
--- (decode: length, reserved, shape, range, nonfinite), which a receiver makes only once the
--- tag verified. The receiver it is judged as is the one of the datagram's own link: version 3
--- for a version-3 datagram; version 2 without a tag when the datagram is exactly header and
--- payload long (an --insecure link); else version 2 with its tag (the default link).
+-- (decode: length, reserved, shape, length, range of the ticks, nonfinite, range of the
+-- values), which a receiver makes only once the tag verified (this dissector assumes it does;
+-- in version 3 it checks only what the clear header decides). The receiver it is judged as is
+-- the one of the datagram's own link: version 3 for a version-3 datagram; version 2 without a
+-- tag when the datagram is exactly header and payload long (an --insecure link); else version 2
+-- with its tag (the default link).
 
 local npcs = Proto("npcs", "npcs networked predictive control")
 
@@ -92,12 +94,14 @@ local function finite(x)
     return x == x and x ~= math.huge and x ~= -math.huge
 end
 
--- `n` doubles from offset `off` into `tree`; then the codec's value checks over all of them
--- (wire._floats: any non-finite one first, then any beyond MAX_VALUE)
-local function values(tvb, tree, field, off, n, bad)
+-- `n` doubles from offset `off` into `tree` (the i-th labelled with tick `first + i` if given),
+-- noting in `bad` what the codec's value checks find (wire._floats: a non-finite value is
+-- refused before one beyond MAX_VALUE)
+local function values(tvb, tree, field, off, n, bad, first)
     for i = 0, n - 1 do
         local v = tvb(off + 8 * i, 8):float()
-        tree:add(field, tvb(off + 8 * i, 8))
+        local item = tree:add(field, tvb(off + 8 * i, 8))
+        if first then item:append_text(" (tick " .. tostring(first + i) .. ")") end
         if not finite(v) then bad.nonfinite = true elseif math.abs(v) > MAX_VALUE then bad.range = true end
     end
 end
@@ -164,7 +168,7 @@ local function dissect_control(tvb, tree, off, plen)
         local base = off + CONTROL_HEAD + 8 * c * a
         local at = tree:add(f.axis, tvb(base, 8 * c), a)
         at:set_text("Axis " .. a .. ": " .. c .. " values")
-        values(tvb, at, f.value, base, c, bad)
+        values(tvb, at, f.value, base, c, bad, start)
     end
     return value_reason(tree, bad),
         "control answers=" .. tostring(answer) .. " start=" .. tostring(start) .. " values=" .. n .. "x" .. c
@@ -225,6 +229,12 @@ local function dissect_encrypted(tvb, tree, kind, plen, flags)
     return nil, what
 end
 
+-- a 64-bit number in hex without leading zeros (the Info column)
+local function short_hex(u)
+    local s = u:tohex():gsub("^0+", "")
+    return s == "" and "0" or s
+end
+
 local function header_fields(tvb, tree, kind)
     local ft = tree:add(f.flags, tvb(4, 2))
     if kind == STATE then
@@ -281,11 +291,11 @@ function npcs.dissector(tvb, pinfo, root)
         local why = version == 1 and "version 1 is retired" or "version " .. version .. " is not 2 or 3"
         reason = malformed(tree, "version", why)
     elseif plen ~= len - HEADER - tag then
-        local also = version == V_HMAC and (" (" .. (len - HEADER - HMAC_TAG) .. " with a 32-byte tag)") or ""
-        reason = malformed(tree, "length", "header says " .. plen .. " payload bytes, the datagram has "
-            .. (len - HEADER - tag) .. also)
+        local holds = (len - HEADER - tag) .. " after the header and the " .. tag .. "-byte tag"
+        if version == V_HMAC then holds = holds .. " (" .. (len - HEADER) .. " without a tag)" end
+        reason = malformed(tree, "length", "header says " .. plen .. " payload bytes, the datagram holds " .. holds)
     elseif not TYPES[kind] then
-        reason = malformed(tree, "type", "type " .. kind)
+        reason = malformed(tree, "type", "unknown type " .. kind)
     elseif version == V_AEAD then
         reason, info = dissect_encrypted(tvb, tree, kind, plen, flags)
     elseif kind == STATE then
@@ -322,7 +332,7 @@ function npcs.dissector(tvb, pinfo, root)
         local extra = ""
         if kind == STATE and bit.band(flags, 1) ~= 0 then extra = extra .. " BRAKING" end
         if kind == STATE and bit.band(flags, 2) ~= 0 then extra = extra .. " CLAMPED" end
-        local e = (kind == STATE and " echo=" or " epoch=") .. epoch:tohex()
+        local e = (kind == STATE and " echo=" or " epoch=") .. short_hex(epoch)
         pinfo.cols.info:set("v" .. version .. " " .. info .. " seq=" .. tostring(seq) .. e .. extra)
     end
     return len
