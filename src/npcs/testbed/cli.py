@@ -18,7 +18,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from ..cli import UsageError, _add_config_args
+from ..clikit import add_config_args
+from ..errors import UsageError
 
 __all__ = ["register"]
 
@@ -36,7 +37,7 @@ def register(sub: Any) -> None:
     tsub.required = True
 
     up = tsub.add_parser("up", help="create the namespaces, links and routes and start the link emulator")
-    _add_config_args(up)
+    add_config_args(up)
     _add_name(up)
     up.set_defaults(func=cmd_up)
 
@@ -51,7 +52,7 @@ def register(sub: Any) -> None:
     st.set_defaults(func=cmd_status)
 
     run = tsub.add_parser("run", help="run the real-time plant (A) and controller (B) over the testbed")
-    _add_config_args(run)
+    add_config_args(run)
     _add_name(run)
     run.add_argument("--duration", type=float, metavar="S", help="run this long (sets sim.duration_s)")
     run.add_argument(
@@ -203,7 +204,7 @@ def _print_run(m: dict[str, Any]) -> None:
     try:
         from ..realtime.cli import _print_realtime_summary
     except ImportError:  # pragma: no cover - the real-time summary moved
-        from ..cli import _print_summary as _print_realtime_summary
+        from ..clikit import print_summary as _print_realtime_summary
 
     _print_realtime_summary(m)
     tb = m["testbed"]
@@ -237,7 +238,7 @@ def _start_captures(args: argparse.Namespace, tb: Any, cfg: Any) -> tuple[list[A
     """With --pcap: the testbed up (so its namespaces exist), tcpdump in A and in B."""
     if args.pcap is None:
         return [], False
-    from ..cli import ensure_out_dir
+    from ..clikit import ensure_out_dir
     from ..wireshark.capture import PacketCapture, capture_problem
 
     problem = capture_problem()
@@ -289,7 +290,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides.append(f"testbed.cross.load={args.cross_load!r}")
     cfg = load_config(args.config, overrides)
     tb = _testbed(args)
-    from ..cli import ensure_out_dir
+    from ..clikit import ensure_out_dir
 
     ensure_out_dir(args.out)
     live = sys.stderr.isatty() and not args.quiet and not args.json

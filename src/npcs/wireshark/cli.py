@@ -22,7 +22,7 @@ def register(sub: Any) -> None:
 
 
 def cmd_wireshark(args: argparse.Namespace) -> int:
-    from ..cli import ensure_out_dir
+    from ..clikit import ensure_out_dir
     from . import dissector_path
 
     src = dissector_path()
