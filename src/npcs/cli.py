@@ -97,6 +97,7 @@ COMMANDS: dict[str, str] = {
     "testbed": "npcs.testbed.cli",
     "trace": "npcs.traces.cli",
     "export": "npcs.export",
+    "wireshark": "npcs.wireshark.cli",
 }
 """Every sub-command beside ``simulate`` and the module that defines it (``register(sub)``)."""
 
