@@ -27,7 +27,7 @@ LAYER = {
     **dict.fromkeys(("errors", "config", "seeding", "model", "reference", "rules", "netem_syntax", "clikit",
                      "ur_models", "data"), 0.0),
     **dict.fromkeys(("control", "network", "plants"), 1.0),
-    **dict.fromkeys(("metrics", "result", "loop", "interop"), 2.0),
+    **dict.fromkeys(("metrics", "result", "loop", "interop", "capture"), 2.0),
     **dict.fromkeys(("sim", "realtime"), 3.0),
     "testbed": 3.5,
     **dict.fromkeys(("experiments", "analysis", "traces", "gym", "export", "wireshark"), 4.0),

@@ -282,7 +282,7 @@ def captures(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Four captures made at once: ``npcs realtime`` in versions 2 and 3 (through its relay), and
     in each version a handshake between a standalone controller (no --session: it greets the
     plant with a hello) and a plant."""
-    from npcs.wireshark.capture import PacketCapture
+    from npcs.capture import PacketCapture
 
     _need("tcpdump")
     _need("tshark")
@@ -373,7 +373,7 @@ def test_captures_merge_by_time(captures: dict[str, Path], tmp_path: Path) -> No
     # the testbed captures A and B apart and merges them: split a capture by direction, merge it back
     import dpkt
 
-    from npcs.wireshark.capture import merge
+    from npcs.capture import merge
 
     with captures["realtime-hmac"].open("rb") as f:
         frames = list(dpkt.pcap.Reader(f))

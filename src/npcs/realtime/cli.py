@@ -428,7 +428,7 @@ def _start_capture(path: Path | None) -> Any:
     """tcpdump on the loopback, started before the nodes pick their ports (None: no --pcap)."""
     if path is None:
         return None
-    from ..wireshark.capture import PacketCapture, capture_problem
+    from ..capture import PacketCapture, capture_problem
 
     problem = capture_problem()
     if problem is not None:
@@ -449,7 +449,7 @@ def _finish_capture(capture: Any, path: Path | None, ports: list[int]) -> None:
     """Stop the capture and keep the run's datagrams only (the run's ports) in ``path``."""
     if capture is None or path is None:
         return
-    from ..wireshark.capture import keep_ports
+    from ..capture import keep_ports
 
     capture.stop()
     try:

@@ -238,8 +238,8 @@ def _start_captures(args: argparse.Namespace, tb: Any, cfg: Any) -> tuple[list[A
     """With --pcap: the testbed up (so its namespaces exist), tcpdump in A and in B."""
     if args.pcap is None:
         return [], False
+    from ..capture import PacketCapture, capture_problem
     from ..clikit import ensure_out_dir
-    from ..wireshark.capture import PacketCapture, capture_problem
 
     problem = capture_problem()
     if problem is not None:
@@ -266,7 +266,7 @@ def _start_captures(args: argparse.Namespace, tb: Any, cfg: Any) -> tuple[list[A
 def _finish_captures(captures: list[Any], path: Path | None) -> None:
     if not captures or path is None:
         return
-    from ..wireshark.capture import merge
+    from ..capture import merge
 
     for c in captures:
         c.stop()

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..capture import UnsupportedLink, network_layer, open_reader
 from .model import Trace, TraceFormatError
 
 __all__ = ["read_pcap", "udp_datagrams", "Direction"]
@@ -39,16 +40,16 @@ def udp_datagrams(path: str | Path) -> list[tuple[float, str, int, str, int, byt
     except OSError as err:
         raise TraceFormatError(f"{p}: {err.strerror or err}") from None
     with f:
-        magic = f.read(4)
-        f.seek(0)
         try:
-            reader: Any = dpkt.pcapng.Reader(f) if magic == b"\x0a\x0d\x0d\x0a" else dpkt.pcap.Reader(f)
+            reader: Any = open_reader(f)
         except (ValueError, dpkt.dpkt.NeedData, dpkt.dpkt.UnpackError) as err:
             raise TraceFormatError(f"{p}: not a pcap or pcapng capture ({err})") from None
         link = reader.datalink()
         for ts, buf in reader:
             try:
-                ip = _network_layer(link, buf)
+                ip = network_layer(link, buf)
+            except UnsupportedLink as err:
+                raise TraceFormatError(str(err)) from None
             except (dpkt.dpkt.UnpackError, IndexError, ValueError):
                 continue
             if ip is None or not isinstance(ip.data, dpkt.udp.UDP):
@@ -58,27 +59,6 @@ def udp_datagrams(path: str | Path) -> list[tuple[float, str, int, str, int, byt
                 (float(ts), _addr(ip.src), int(udp.sport), _addr(ip.dst), int(udp.dport), bytes(udp.data))
             )
     return out
-
-
-def _network_layer(link: int, buf: bytes) -> Any:
-    import dpkt
-
-    if link == dpkt.pcap.DLT_EN10MB:
-        frame = dpkt.ethernet.Ethernet(buf)
-        data = frame.data
-    elif link == dpkt.pcap.DLT_LINUX_SLL:
-        data = dpkt.sll.SLL(buf).data
-    elif link == 276:  # DLT_LINUX_SLL2
-        data = dpkt.sll2.SLL2(buf).data
-    elif link in (dpkt.pcap.DLT_RAW, 101, 228, 229):
-        data = dpkt.ip6.IP6(buf) if buf[0] >> 4 == 6 else dpkt.ip.IP(buf)
-    elif link in (dpkt.pcap.DLT_NULL, dpkt.pcap.DLT_LOOP):
-        data = dpkt.loopback.Loopback(buf).data
-    else:
-        raise TraceFormatError(
-            f"link type {link} is not supported (Ethernet, Linux cooked, raw IP, loopback)"
-        )
-    return data if isinstance(data, (dpkt.ip.IP, dpkt.ip6.IP6)) else None
 
 
 @dataclass

@@ -17,7 +17,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..errors import UsageError
+from .errors import UsageError
 
 __all__ = ["PacketCapture", "capture_problem", "keep_ports", "merge"]
 
@@ -132,7 +132,12 @@ class PacketCapture:
         self.stop()
 
 
-def _reader(f: Any) -> Any:
+class UnsupportedLink(ValueError):
+    """A capture whose link type has no known way to its IP packets."""
+
+
+def open_reader(f: Any) -> Any:
+    """A dpkt reader of an open pcap or pcapng file (told apart by their first four bytes)."""
     import dpkt
 
     magic = f.read(4)
@@ -140,21 +145,38 @@ def _reader(f: Any) -> Any:
     return dpkt.pcapng.Reader(f) if magic == b"\x0a\x0d\x0d\x0a" else dpkt.pcap.Reader(f)
 
 
+def network_layer(link: int, buf: bytes) -> Any:
+    """The IP (v4 or v6) packet in one frame of link type ``link``, or None when it holds none."""
+    import dpkt
+
+    if link == dpkt.pcap.DLT_EN10MB:
+        data = dpkt.ethernet.Ethernet(buf).data
+    elif link == dpkt.pcap.DLT_LINUX_SLL:
+        data = dpkt.sll.SLL(buf).data
+    elif link == 276:  # DLT_LINUX_SLL2
+        data = dpkt.sll2.SLL2(buf).data
+    elif link in (dpkt.pcap.DLT_RAW, 101, 228, 229):
+        data = dpkt.ip6.IP6(buf) if buf[0] >> 4 == 6 else dpkt.ip.IP(buf)
+    elif link in (dpkt.pcap.DLT_NULL, dpkt.pcap.DLT_LOOP):
+        data = dpkt.loopback.Loopback(buf).data
+    else:
+        raise UnsupportedLink(f"link type {link} is not supported (Ethernet, Linux cooked, raw IP, loopback)")
+    return data if isinstance(data, (dpkt.ip.IP, dpkt.ip6.IP6)) else None
+
+
 def keep_ports(src: Path, dst: Path, ports: Iterable[int]) -> int:
     """Copy to ``dst`` the UDP datagrams of ``src`` from or to one of ``ports``; how many."""
     import dpkt
 
-    from ..traces.pcap import _network_layer
-
     wanted = set(ports)
     kept = 0
     with src.open("rb") as fi, dst.open("wb") as fo:
-        reader = _reader(fi)
+        reader = open_reader(fi)
         link = reader.datalink()
         writer = dpkt.pcap.Writer(fo, linktype=link, snaplen=262144, nano=False)
         for ts, buf in reader:
             try:
-                ip = _network_layer(link, buf)
+                ip = network_layer(link, buf)
             except (dpkt.dpkt.UnpackError, IndexError, ValueError):
                 continue
             if (
@@ -175,7 +197,7 @@ def merge(sources: Sequence[Path], dst: Path) -> int:
     link = None
     for i, src in enumerate(sources):
         with src.open("rb") as f:
-            reader = _reader(f)
+            reader = open_reader(f)
             if link is not None and reader.datalink() != link:
                 raise UsageError(f"--pcap: {src} has another link type than {sources[0]}")
             link = reader.datalink()
