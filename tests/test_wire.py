@@ -195,6 +195,23 @@ def test_padding_must_be_zero() -> None:
     assert err.value.reason == "reserved"
 
 
+@pytest.mark.parametrize(
+    ("kind", "flags"), [("control", 1), ("control", 0x8000), ("state", 4), ("state", 0xFFFF)]
+)
+def test_undefined_flags_are_reserved(kind: str, flags: int) -> None:
+    """Only a state's bits 0 (braking) and 1 (clamped) mean something; every other flag bit is
+    refused, so an accepted datagram is the one encoding of its packet."""
+    pkt = StatePacket(3, np.ones((2, 4)), 1, 2) if kind == "state" else None
+    raw = encode(pkt, flags=flags) if pkt is not None else bytearray(_valid_control())
+    if pkt is None:
+        raw[4:6] = flags.to_bytes(2, "big")
+    with pytest.raises(WireError) as err:
+        decode(bytes(raw))
+    assert err.value.reason == "reserved"
+    if kind == "state":  # the defined bits pass
+        assert decode(encode(pkt, flags=flags & wire.STATE_FLAGS))[1].flags == flags & 3
+
+
 def test_sign_verify() -> None:
     key = b"k" * 32
     raw = _valid_control()

@@ -85,6 +85,7 @@ HELLO = 3
 TYPES = (STATE, CONTROL, HELLO)
 FLAG_BRAKING = 1
 FLAG_CLAMPED = 2
+STATE_FLAGS = FLAG_BRAKING | FLAG_CLAMPED  # the state flags defined; others are reserved
 TAG_SIZE = 32
 """The HMAC-SHA256 tag of version 2 [bytes]."""
 AEAD_TAG_SIZE = 16
@@ -316,6 +317,8 @@ def decode(data: bytes | bytearray | memoryview) -> tuple[Header, Packet]:
         tick, ans, arr, n, pad = _STATE.unpack_from(data, HEADER_SIZE)
         if pad != b"\0\0\0":
             raise WireError("reserved", "padding must be zero")
+        if flags & ~STATE_FLAGS:
+            raise WireError("reserved", "state flags beyond bits 0 and 1")
         if not 1 <= n <= MAX_AXES:
             raise WireError("shape", f"n_axes {n}")
         if plen != _STATE.size + 32 * n:
@@ -330,6 +333,8 @@ def decode(data: bytes | bytearray | memoryview) -> tuple[Header, Packet]:
         answer, start, n, pad, count = _CONTROL.unpack_from(data, HEADER_SIZE)
         if pad != 0:
             raise WireError("reserved", "padding must be zero")
+        if flags != 0:
+            raise WireError("reserved", "control flags must be zero")
         if not 1 <= n <= MAX_AXES or not 1 <= count <= MAX_COUNT:
             raise WireError("shape", f"n_axes {n}, count {count}")
         if plen != _CONTROL.size + 8 * n * count:

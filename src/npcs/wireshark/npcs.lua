@@ -112,7 +112,7 @@ local function value_reason(tree, bad)
     return nil
 end
 
-local function dissect_state(tvb, tree, off, plen)
+local function dissect_state(tvb, tree, off, plen, flags)
     if plen < STATE_HEAD then return malformed(tree, "length", "state payload shorter than 28 bytes") end
     local tick = tvb(off, 8):uint64()
     local ans = tvb(off + 8, 8):int64()
@@ -124,6 +124,7 @@ local function dissect_state(tvb, tree, off, plen)
     tree:add(f.axes, tvb(off + 24, 1))
     tree:add(f.padding, tvb(off + 25, 3))
     if tvb(off + 25, 3):uint() ~= 0 then return malformed(tree, "reserved", "padding must be zero") end
+    if bit.band(flags, 0xfffc) ~= 0 then return malformed(tree, "reserved", "state flags beyond bits 0 and 1") end
     if n < 1 or n > MAX_AXES then return malformed(tree, "shape", "axes " .. n .. " (1.." .. MAX_AXES .. ")") end
     if plen ~= STATE_HEAD + 32 * n then
         return malformed(tree, "length", "state payload of " .. plen .. " bytes for " .. n .. " axes")
@@ -144,7 +145,7 @@ local function dissect_state(tvb, tree, off, plen)
     return value_reason(tree, bad), "state tick=" .. tostring(tick) .. " axes=" .. n
 end
 
-local function dissect_control(tvb, tree, off, plen)
+local function dissect_control(tvb, tree, off, plen, flags)
     if plen < CONTROL_HEAD then return malformed(tree, "length", "control payload shorter than 20 bytes") end
     local answer = tvb(off, 8):uint64()
     local start = tvb(off + 8, 8):uint64()
@@ -156,6 +157,7 @@ local function dissect_control(tvb, tree, off, plen)
     tree:add(f.padding, tvb(off + 17, 1))
     tree:add(f.count, tvb(off + 18, 2))
     if tvb(off + 17, 1):uint() ~= 0 then return malformed(tree, "reserved", "padding must be zero") end
+    if flags ~= 0 then return malformed(tree, "reserved", "control flags must be zero") end
     if n < 1 or n > MAX_AXES or c < 1 or c > MAX_COUNT then
         return malformed(tree, "shape", "axes " .. n .. ", values " .. c)
     end
@@ -192,7 +194,7 @@ local function control_fits(k)
 end
 
 -- version 3: the payload is ciphertext; of the codec's payload checks only those that the
--- clear header decides are made (the payload length; a hello's flags)
+-- clear header decides are made (the payload length; the flags)
 local function dissect_encrypted(tvb, tree, kind, plen, flags)
     local session, epoch = tvb(8, 8):uint64(), tvb(16, 8):uint64()
     local ct = tree:add(f.ciphertext, tvb(HEADER, plen))
@@ -211,6 +213,7 @@ local function dissect_encrypted(tvb, tree, kind, plen, flags)
     local what = TYPES[kind] .. " (encrypted, " .. plen .. " bytes)"
     if kind == STATE then
         if plen < STATE_HEAD then return malformed(tree, "length", "state payload shorter than 28 bytes") end
+        if bit.band(flags, 0xfffc) ~= 0 then return malformed(tree, "reserved", "state flags beyond bits 0 and 1") end
         local rest = plen - STATE_HEAD
         if rest % 32 ~= 0 or rest / 32 < 1 or rest / 32 > MAX_AXES then
             return malformed(tree, undecided, "no state packet has a payload of " .. plen .. " bytes (the receiver's reason depends on the encrypted bytes)")
@@ -218,6 +221,7 @@ local function dissect_encrypted(tvb, tree, kind, plen, flags)
         return nil, what
     elseif kind == CONTROL then
         if plen < CONTROL_HEAD then return malformed(tree, "length", "control payload shorter than 20 bytes") end
+        if flags ~= 0 then return malformed(tree, "reserved", "control flags must be zero") end
         local rest = plen - CONTROL_HEAD
         if rest % 8 ~= 0 or not control_fits(rest / 8) then
             return malformed(tree, undecided, "no control packet has a payload of " .. plen .. " bytes (the receiver's reason depends on the encrypted bytes)")
@@ -299,9 +303,9 @@ function npcs.dissector(tvb, pinfo, root)
     elseif version == V_AEAD then
         reason, info = dissect_encrypted(tvb, tree, kind, plen, flags)
     elseif kind == STATE then
-        reason, info = dissect_state(tvb, tree, HEADER, plen)
+        reason, info = dissect_state(tvb, tree, HEADER, plen, flags)
     elseif kind == CONTROL then
-        reason, info = dissect_control(tvb, tree, HEADER, plen)
+        reason, info = dissect_control(tvb, tree, HEADER, plen, flags)
     else
         reason, info = dissect_hello(tvb, tree, HEADER, plen, flags)
     end
