@@ -124,3 +124,16 @@ def test_no_import_cycles() -> None:
         if v not in index:
             visit(v)
     assert cycles == []
+
+
+def test_the_command_line_module_loads_neither_numpy_nor_pydantic() -> None:
+    """npcs.cli sets BLAS's threads and pydantic's plugins in the environment; that works only
+    while importing it loads neither library (and keeps ``npcs --help`` quick)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, npcs.cli; print(sorted(m for m in ('numpy', 'pydantic', 'scipy') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

@@ -15,12 +15,17 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from .clikit import Parser, add_config_args, ensure_out_dir, load_args_config, print_summary
+from .errors import UsageError
+
 # the command line uses no pydantic plugins: skip their entry-point scan (a library user's
 # process is left alone; this is set only when the ``npcs`` command runs)
 os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
-
-from .clikit import Parser, add_config_args, ensure_out_dir, load_args_config, print_summary
-from .errors import UsageError
+# a run's matrices are 2 x 2 to 12 x 12: BLAS worker threads only spin (they cost a run twice
+# its own CPU); one thread unless the user asks for more. Both are set before numpy and
+# pydantic load: the modules above load neither (tests/test_layers.py holds them to it)
+for _blas in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_blas, "1")
 
 __all__ = ["main", "UsageError", "ensure_out_dir"]
 

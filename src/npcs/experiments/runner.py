@@ -168,6 +168,7 @@ def execute(
                 on_result(res["record"])
     finally:
         bar.close()
+        store.sync()
     return SweepSummary(
         len(specs), unique, skipped, len(todo) if todo else 0, failed, time.perf_counter() - t0
     )

@@ -27,9 +27,11 @@ A store directory belongs to one plan (a sweep's grid and seeds, or a form of re
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import os
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,9 +133,13 @@ class RunSpec:
     runner: str = "offline"
     """'offline' (the discrete-event simulator) or 'testbed' (real time in the namespaces)."""
 
-    @property
+    @functools.cached_property
     def id(self) -> str:
         return run_id(self.config, self.keep_trace, self.runner)
+
+
+SYNC_EVERY_S = 1.0
+"""How long a finished run's line may wait for its fsync (a power cut loses at most this)."""
 
 
 class ResultStore:
@@ -155,6 +161,7 @@ class ResultStore:
         (self.root / "traces").mkdir(exist_ok=True)
         self.runs_path = self.root / "runs.jsonl"
         self.retry = retry
+        self._unsynced_since: float | None = None
         self._records: dict[str, dict[str, Any]] = {}
         self.invalid: list[tuple[int, str]] = []
         """(line number, why) of each record skipped on loading."""
@@ -282,8 +289,26 @@ class ResultStore:
         with self.runs_path.open("ab") as fh:
             fh.write(prefix + line.encode())
             fh.flush()
-            os.fsync(fh.fileno())
+            # the line is the kernel's once written (a killed sweep keeps it); on the disk at
+            # least every SYNC_EVERY_S and when the sweep ends (sync), against a power cut
+            now = time.monotonic()
+            if self._unsynced_since is None:
+                self._unsynced_since = now
+            if now - self._unsynced_since >= SYNC_EVERY_S:
+                os.fsync(fh.fileno())
+                self._unsynced_since = None
         self._remember(json.loads(line))
+
+    def sync(self) -> None:
+        """Put every line written so far on the disk."""
+        if self._unsynced_since is None or not self.runs_path.exists():
+            return
+        fd = os.open(self.runs_path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        self._unsynced_since = None
 
     def table(self, specs: Iterable[RunSpec]) -> list[dict[str, Any]]:
         """Rows of the results table for ``specs``, in plan order, for the runs that are done."""
