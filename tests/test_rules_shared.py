@@ -33,12 +33,19 @@ MUTANTS = [
     (5, "controller.pxi", "    a_max = m + c.horizon - width + c.half", "before", "if _MUT == 5: a = a + 1", "window placement"),
     (6, "controller.pxi", "            c.buf[ax, j - c.base] = c.ov[ax, j - s]", "after", "if _MUT == 6: c.buf[ax, j - c.base] = 0.0", "inputs already sent"),
     (7, "estimator.pxi", "    theta[0] += g0 * err", "before", "if _MUT == 7: err = 1.01 * err", "RLS update"),
-    (8, "predictor.pxi", "        if f.integrator:", "before", "if _MUT == 8: u = 1.01 * u", "predictor"),
+    (8, "predictor.pxi", "        model_step(f.integrator, &x1, &x2, u, t1, t2, t3, dt, h, p12, p22, g1, g2)", "before", "if _MUT == 8: u = 1.01 * u", "predictor"),
     (9, "plant.pxi", "    x2[0] = phi22 * v + g2 * w", "before", "if _MUT == 9: w = 1.01 * w", "plant step"),
     (10, "plant.pxi", "    return clamp_limit(u, limit)", "before", "if _MUT == 10: u = 1.01 * u", "ideal law"),
     (11, "metrics.pxi", "    neumaier(&mc.sq[0], &mc.sq[1], e2)", "before", "if _MUT == 11: e2 = 2.0 * e2", "metric accumulation"),
     (12, "plant.pxi", "        out[4 * ax + 3] = ps.up[ax]", "after", "if _MUT == 12: out[4 * ax + 3] = 0.0", "state packet samples"),
+    (13, "predictor.pxi", "    return clamp_limit(u, L.limit)", "before", "if _MUT == 13: u = 1.01 * u", "servo law"),
+    (14, "predictor.pxi", "    return z + dz", "before", "if _MUT == 14: dz = 1.01 * dz", "servo integral"),
+    (15, "controller.pxi", "    c.kx[ax, 0] = x1 + k11 * n1 + k12 * n2", "before", "if _MUT == 15: n1 = 1.01 * n1", "Kalman correction"),
+    (16, "controller.pxi", "            state = c.frow", "after", "if _MUT == 16: c.frow[0, 1] = 1.01 * c.frow[0, 1]", "filtered state used"),
 ]  # fmt: skip
+"""(number, file, anchor line, before/after, inserted line, the rule). Each mutant must change
+the runs (the paper's loop and a servo + Kalman loop, both in the digest) and change every
+engine alike."""
 
 SWITCH = """
 cdef int _MUT = 0
@@ -54,6 +61,7 @@ DRIVER = textwrap.dedent(
     import hashlib, json, sys
     import numpy as np
     from npcs import load_config, simulate
+    from npcs.metrics import TIMING_KEYS
     from npcs.network.delay import SumOfSinesDelay
     from npcs.network.loss import BernoulliLoss
     from npcs.rules import _rules
@@ -61,13 +69,15 @@ DRIVER = textwrap.dedent(
 
     SETS = ["sim.duration_s=8", "sim.eval_start_s=2", "network.forward.loss.kind=bernoulli",
             "network.forward.loss.rate=0.2", "network.feedback.rate_bps=12000", "network.feedback.queue_bytes=300"]
+    SERVO = ["sim.duration_s=4", "sim.eval_start_s=1", "network.forward.loss.kind=bernoulli",
+             "network.forward.loss.rate=0.2", "controller.tracking=servo", "controller.state_filter=kalman"]
 
     def digest(result, metrics_too):
         h = hashlib.sha256()
         for name in sorted(result.trace):
             h.update(np.ascontiguousarray(result.trace[name]).tobytes())
         if metrics_too:
-            h.update(json.dumps({k: v for k, v in result.metrics.items() if k != "wall_time_s"},
+            h.update(json.dumps({k: v for k, v in result.metrics.items() if k not in TIMING_KEYS},
                                 sort_keys=True, default=str).encode())
         return h.hexdigest()
 
@@ -82,8 +92,9 @@ DRIVER = textwrap.dedent(
         _rules._set_mutant(k)
         res = {}
         for engine in ("compiled", "objects"):
-            r = simulate(load_config(None, [*SETS, f"sim.engine={engine}"]))
-            res[engine] = {"trace": digest(r, False), "all": digest(r, True)}
+            runs = [simulate(load_config(None, [*sets, f"sim.engine={engine}"])) for sets in (SETS, SERVO)]
+            res[engine] = {"trace": "".join(digest(r, False) for r in runs),
+                           "all": "".join(digest(r, True) for r in runs)}
         res["link"] = hashlib.sha256(json.dumps(link()).encode()).hexdigest()
         out[k] = res
     print(json.dumps(out))

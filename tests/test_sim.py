@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from npcs.config import Config, load_config
 from npcs.control.lqr import axis_lqr_gain
+from npcs.metrics import TIMING_KEYS
 from npcs.network.wire import control_packet_size
 from npcs.sim.offline import simulate
 
@@ -214,7 +215,7 @@ def test_compiled_engine_equals_object_engine(case: dict[str, object]) -> None:
     for name in a.trace:
         assert np.array_equal(a.trace[name], b.trace[name], equal_nan=True), name
     for key, value in a.metrics.items():
-        if key != "wall_time_s":
+        if key not in TIMING_KEYS:
             assert b.metrics[key] == value, key
 
 
@@ -234,8 +235,8 @@ def test_engines_agree_over_a_long_run(extra: list[str]) -> None:
     assert a.trace["t"].size == b.trace["t"].size == 37_500
     for name in a.trace:
         assert np.array_equal(a.trace[name], b.trace[name], equal_nan=True), name
-    assert {k: v for k, v in a.metrics.items() if k != "wall_time_s"} == {
-        k: v for k, v in b.metrics.items() if k != "wall_time_s"
+    assert {k: v for k, v in a.metrics.items() if k not in TIMING_KEYS} == {
+        k: v for k, v in b.metrics.items() if k not in TIMING_KEYS
     }
 
 

@@ -8,6 +8,7 @@ with independent phases, and no loss.
 from __future__ import annotations
 
 import json
+import math
 import types
 import typing
 from pathlib import Path
@@ -310,7 +311,68 @@ class ReferenceConfig(_Model):
         return v
 
 
+class KalmanConfig(_Model):
+    """The Kalman filter at the controller (``controller.state_filter = "kalman"``)."""
+
+    noise_std: tuple[NonNegFloat, NonNegFloat] | None = None
+    """Measurement std the filter assumes, position [m] and velocity [m/s]; None: plant.noise_std."""
+    accel_std: NonNegFloat = 0.02
+    """Model error the filter allows per tick, an acceleration held over it [m/s^2]; larger
+    follows the measurements more closely, smaller smooths more (docs/controllers.md)."""
+
+
+class MPCConfig(_Model):
+    """The constrained MPC (``controller.kind = "mpc"``); the acceleration limit is the plant's."""
+
+    velocity_limit_mps: PositiveFloat | None = None
+    """Speed limit of the plan [m/s]; None for none."""
+    position_limits_m: tuple[FiniteFloat, FiniteFloat] | None = None
+    """Lower and upper position bounds of the plan [m]; None for none."""
+    time_budget_s: PositiveFloat | None = None
+    """A solve longer than this (wall clock) sends the braking sequence instead, and counts as
+    an overrun. None: no budget, which an offline run that must repeat bit for bit needs; a real
+    controller should set one within its tick."""
+    max_iter: Annotated[int, Field(ge=1, le=1_000_000)] = 4000
+    eps_abs: PositiveFloat = 1e-4
+    eps_rel: PositiveFloat = 1e-4
+    rho: PositiveFloat = 1.0
+    polish: bool = True
+    warm_start: bool = True
+
+    @model_validator(mode="after")
+    def _limits_increase(self) -> MPCConfig:
+        if self.position_limits_m is not None and not self.position_limits_m[0] < self.position_limits_m[1]:
+            raise ValueError(f"position_limits_m must be increasing, got {list(self.position_limits_m)}")
+        return self
+
+    @property
+    def velocity_limit(self) -> float:
+        return math.inf if self.velocity_limit_mps is None else float(self.velocity_limit_mps)
+
+    @property
+    def position_limits(self) -> tuple[float, float]:
+        return (-math.inf, math.inf) if self.position_limits_m is None else self.position_limits_m
+
+
 class ControllerConfig(_Model):
+    kind: Literal["lqr", "mpc"] = "lqr"
+    """'lqr': the paper's predictor and LQR over the horizon; 'mpc': a constrained quadratic
+    program over the horizon from the predicted state each packet (OSQP, pip "npcs[mpc]"),
+    with the plant's acceleration limit and controller.mpc's limits."""
+    tracking: Literal["paper", "servo"] = "paper"
+    """'paper': u = -K (x - r). 'servo': feedforward from the reference's derivatives through
+    the estimated model plus integral action on the position error, the gain designed on the
+    augmented system (LQI, weight q_integral), clamped at the acceleration limit with
+    anti-windup (docs/controllers.md). With kind = "mpc" the feedforward is the plan's input
+    reference."""
+    q_integral: PositiveFloat = 2.0
+    """Weight on the integral of the position error in the servo (LQI) design [1/s^2, relative
+    to q1]; larger removes a bias faster and rings more."""
+    state_filter: Literal["none", "kalman"] = "none"
+    """'kalman': a Kalman filter on the delayed noisy measurements with the estimated
+    parameters and the inputs applied; the estimator and the predictor use its state."""
+    kalman: KalmanConfig = KalmanConfig()
+    mpc: MPCConfig = MPCConfig()
     horizon: Annotated[int, Field(ge=1, le=4096)] = 100
     delay_margin: Annotated[int, Field(ge=1, le=1024)] = 16
     use_predictor: bool = True

@@ -6,7 +6,8 @@ real-time plant node differ only in their clock and transport.
    use and when it arrived);
 2. :meth:`PlantTick.offer`: every control packet that has arrived, to the compensator;
 3. :meth:`PlantTick.apply`: hold the compensator's input over the tick, step the ideal twin on
-   the same noise under ``u = -K (y - r)``, and remember what the plant applied.
+   the same noise under the same controller without the network (:class:`npcs.rules.IdealLaw`),
+   and remember what both applied.
 
 The compiled offline loop (:class:`npcs.rules.AxisEngine`) runs the same rules in the same
 order for the axis plant; the tests hold the engines to the same trace.
@@ -22,7 +23,7 @@ from numpy.typing import NDArray
 from .control.compensator import DelayCompensator
 from .network.wire import ControlPacket, StatePacket
 from .plants import Plant
-from .rules import PlantSide, ReferenceWindow, ideal_inputs
+from .rules import IdealLaw, PlantSide, ReferenceWindow
 
 __all__ = ["PlantTick", "TickOutcome"]
 
@@ -52,10 +53,8 @@ class PlantTick:
     plant, ideal : Plant
     comp : DelayCompensator
     reference : ReferenceWindow
-    gain : ndarray, shape (2,)
-        The LQR gain of the ideal loop.
-    accel_limit : float
-        The ideal's clamp [m/s^2] (the plant's is the compensator's).
+    ideal_law : IdealLaw
+        The ideal loop's controller (its clamp is the plant's acceleration limit).
     divergence : float
         |x1 - x1_ideal| beyond this (or not finite) ends the run [m].
     """
@@ -66,14 +65,12 @@ class PlantTick:
         ideal: Plant,
         comp: DelayCompensator,
         reference: ReferenceWindow,
-        gain: FloatArray,
-        accel_limit: float,
+        ideal_law: IdealLaw,
         divergence: float,
     ) -> None:
         self.plant, self.ideal, self.comp = plant, ideal, comp
         self.reference = reference
-        self.gain = np.asarray(gain, dtype=float)
-        self.accel_limit = float(accel_limit)
+        self.ideal_law = ideal_law
         self.divergence = float(divergence)
         self.side = PlantSide(plant.n_axes)
         self._y = np.zeros((plant.n_axes, 2))
@@ -94,11 +91,13 @@ class PlantTick:
         plant, ideal, comp, y = self.plant, self.ideal, self.comp, self._y
         u = comp.input_for(k, y[:, 1])
         x, xi = plant.state, ideal.state
+        yi = ideal.measure(k)
+        ui = self.ideal_law.inputs(k, yi, self.reference)
         ref_k = self.reference.at_ticks(k, k + 1)[:, 0, :]
-        ui = ideal_inputs(ideal.measure(k), ref_k, self.gain, self.accel_limit)
         theta = plant.theta_at(k)
         plant.step(k, u)
         ideal.step(k, ui)
+        self.ideal_law.record_applied(yi, ui)
         # a plant with limits may apply its own brake instead of u; it reports what it applied
         self.side.applied(comp, y, plant.applied, bool(plant.braking))
         diverged = not np.abs(x[:, 0] - xi[:, 0]).max() <= self.divergence  # NaN counts as diverged

@@ -21,6 +21,7 @@ __all__ = [
     "PER_AXIS",
     "SHARED",
     "COUNT_KEYS",
+    "TIMING_KEYS",
     "Metrics",
     "trace_columns",
     "build_metrics",
@@ -61,8 +62,14 @@ COUNT_KEYS = (
     "unanswered_states",
     "nonfinite_plans",
     "nonfinite_inputs",
+    "mpc_infeasible",
+    "mpc_overruns",
 )
 """The counters every runner reports (None where a runner cannot know one)."""
+
+TIMING_KEYS = ("wall_time_s", "controller_compute_p50_s", "controller_compute_p99_s")
+"""Metrics measured on the machine's clock: the only ones a run with the same config and seed
+does not repeat."""
 
 GROWTH_WINDOWS = 8
 """The evaluation interval is cut into this many equal windows for the growth test."""
@@ -129,6 +136,11 @@ class Metrics(Mapping[str, Any]):
     unanswered_states: int | None
     nonfinite_plans: int | None
     nonfinite_inputs: int | None
+    mpc_infeasible: int | None
+    """MPC solves that failed (infeasible, unbounded, iteration cap, limits broken) and sent the
+    braking sequence; 0 for the LQR."""
+    mpc_overruns: int | None
+    """MPC solves past controller.mpc.time_budget_s that sent the braking sequence."""
     controller_bytes_per_s: float | None
     theta_rms_error: list[float | None]
     theta_nominal_rms_error: list[float | None]
@@ -139,7 +151,15 @@ class Metrics(Mapping[str, Any]):
     max_abs_error_axes_m: list[float | None] | None
     rms_error_m: float | None
     reference_rms_error_m: float | None
+    """RMS over t >= eval start of the distance of the true position to the reference [m]."""
     ideal_reference_rms_error_m: float | None
+    reference_max_error_m: float | None
+    """Its maximum over the same ticks [m]."""
+    ideal_reference_max_error_m: float | None
+    controller_compute_p50_s: float | None
+    """Median time the controller took per answered state packet [s] (wall clock; offline the
+    control unit's own time, on a real-time controller from receipt to send). Not repeatable."""
+    controller_compute_p99_s: float | None
     plant_counters: dict[str, int] = field(default_factory=dict)
     """Counts the plant keeps itself (the arm's refused commands, ...), with ``ideal_`` twins."""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -236,6 +256,7 @@ def build_metrics(
     lqr_gain: ArrayLike,
     wall_time_s: float,
     plant_counters: Mapping[str, int] | None = None,
+    compute_s: tuple[float | None, float | None] = (None, None),
 ) -> Metrics:
     """The metrics of a run from its accumulated sums (:meth:`npcs.rules.MetricsCore.sums`).
 
@@ -284,6 +305,10 @@ def build_metrics(
         rms_error_m=_finite(math.sqrt(sums["sq"] / n_eval)) if ev else None,
         reference_rms_error_m=_finite(math.sqrt(sums["ref_sq"] / n_eval)) if ev else None,
         ideal_reference_rms_error_m=_finite(math.sqrt(sums["ideal_ref_sq"] / n_eval)) if ev else None,
+        reference_max_error_m=_finite(sums["ref_max"]) if ev else None,
+        ideal_reference_max_error_m=_finite(sums["ideal_ref_max"]) if ev else None,
+        controller_compute_p50_s=_finite(compute_s[0]) if compute_s[0] is not None else None,
+        controller_compute_p99_s=_finite(compute_s[1]) if compute_s[1] is not None else None,
         plant_counters=dict(plant_counters or {}),
     )
 
@@ -301,6 +326,7 @@ def metrics_from_trace(
     lqr_gain: ArrayLike,
     counts: Mapping[str, int | None],
     wall_time_s: float,
+    compute_s: tuple[float | None, float | None] = (None, None),
 ) -> Metrics:
     """The metrics of a recorded trace (a real-time run's, assembled from its nodes' records):
     the same accumulation as the offline engines, row by row. ``counts`` holds the keys of
@@ -334,4 +360,5 @@ def metrics_from_trace(
         lqr_gain=lqr_gain,
         wall_time_s=wall_time_s,
         plant_counters=plant,
+        compute_s=compute_s,
     )

@@ -6,6 +6,7 @@ import functools
 import json
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,26 +87,40 @@ def _disk() -> dict[str, list[float]]:
 @functools.lru_cache(maxsize=4096)
 def _gain(key: tuple[float, float, float, float, float]) -> tuple[float, float]:
     """scipy's solution for ``key`` = (q1, q2, r, theta1, theta2), from the file cache when it
-    holds it (keyed by scipy's version too: the same solver, the same bits)."""
-    import scipy
+    holds it."""
 
-    name = f"{scipy.__version__}|{key!r}"
-    hit = _disk().get(name)
-    if isinstance(hit, list) and len(hit) == 2:
-        return float(hit[0]), float(hit[1])
-    q1, q2, r, t1, t2 = key
-    try:
+    def solve() -> tuple[float, ...]:
+        q1, q2, r, t1, t2 = key
         with np.errstate(all="ignore"):
             k = lqr_gain([[0.0, 1.0], [0.0, t2]], [0.0, t1], np.diag([q1, q2]), [[r]])[0]
+        return float(k[0]), float(k[1])
+
+    k1, k2 = cached_gain("lqr", key, solve, size=2)
+    return k1, k2
+
+
+def cached_gain(
+    kind: str, key: tuple[float, ...], solve: Callable[[], tuple[float, ...]], *, size: int
+) -> tuple[float, ...]:
+    """A gain from the file cache, keyed by ``kind``, ``key`` and scipy's version (the same
+    solver, the same bits), else ``solve()``'s (remembered when finite; a solver error gives
+    infinities)."""
+    import scipy
+
+    name = f"{scipy.__version__}|{kind}|{key!r}"
+    hit = _disk().get(name)
+    if isinstance(hit, list) and len(hit) == size:
+        return tuple(float(v) for v in hit)
+    try:
+        value = tuple(float(v) for v in solve())
     except (np.linalg.LinAlgError, ValueError, OverflowError, ZeroDivisionError):
-        return math.inf, math.inf
-    value = (float(k[0]), float(k[1]))
+        return (math.inf,) * size
     if all(math.isfinite(v) for v in value):
         _remember(name, value)
     return value
 
 
-def _remember(name: str, value: tuple[float, float]) -> None:
+def _remember(name: str, value: tuple[float, ...]) -> None:
     """Add one solution to the file cache (atomically; a cache that cannot be written is skipped)."""
     path = _cache_path()
     if path is None:

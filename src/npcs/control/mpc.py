@@ -28,8 +28,9 @@ fixed inputs followed by :func:`braking_sequence`: the caller sends that and cou
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -38,8 +39,9 @@ from numpy.typing import ArrayLike, NDArray
 from ..model import NOMINAL_THETA, zoh_coefficients
 from ._zoh_numba import _zoh
 from .lqr import axis_discrete_lqr
+from .tracking import THETA1_MIN
 
-__all__ = ["AxisMPC", "MPCResult", "braking_sequence"]
+__all__ = ["AxisMPC", "MPCPlanner", "MPCResult", "braking_sequence"]
 
 FloatArray = NDArray[np.float64]
 
@@ -463,6 +465,11 @@ class AxisMPC:
             sol = np.array(res.x, dtype=float)
             if status in _OK and not np.isfinite(sol).all():
                 status = "error"
+            if status == "time_limit":  # OSQP stopped at the budget: late, not infeasible
+                self.solves += 1
+                self.overruns += 1
+                self._last_x = self._last_y = None
+                return self._braking("overrun", x0_, fixed, th, self.clock() - t0, iters)
             if status not in _OK:
                 return self._fail(status, x0_, fixed, th, t0, iters)
             u = np.clip(sol[:h] * self._su, -self.accel_limit, self.accel_limit)
@@ -539,3 +546,101 @@ class AxisMPC:
             ob[: h - k] = blk[k:]
             ob[h - k :] = 0.0
         return out
+
+
+class MPCPlanner:
+    """The control unit's planner for ``controller.kind = "mpc"``: one :class:`AxisMPC` per axis.
+
+    The control unit calls :meth:`plan` where the paper's loop runs the predictor and the LQR:
+    from the state at tick ``m`` (measured or filtered), with the inputs already sent for
+    ``m .. a-1`` fixed, it plans ``H`` inputs and copies the window ``s .. s+M-1`` into ``out``.
+    The input reference is the feedforward along the horizon with the estimated theta, so a
+    reachable reference costs nothing. A failed or late solve gives the braking sequence (after
+    the fixed inputs), which is sent like any plan; :attr:`failures` and :attr:`overruns` count.
+
+    Parameters
+    ----------
+    n_axes : int
+    reference : ReferenceWindow
+        The reference by tick (position, velocity, acceleration columns).
+    horizon, dt, q, r, accel_limit : see :class:`AxisMPC`
+    settings : MPCConfig-like
+        ``time_budget_s``, ``max_iter``, ``eps_abs``, ``eps_rel``, ``rho``, ``polish``,
+        ``warm_start``.
+    velocity_limits : sequence of float, one per axis [m/s]
+    position_limits : sequence of (float, float), one per axis [m]
+    """
+
+    def __init__(
+        self,
+        n_axes: int,
+        reference: Any,
+        *,
+        horizon: int,
+        dt: float,
+        q: tuple[float, float],
+        r: float,
+        accel_limit: float,
+        settings: Any,
+        velocity_limits: Sequence[float],
+        position_limits: Sequence[tuple[float, float]],
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        if len(velocity_limits) != n_axes or len(position_limits) != n_axes:
+            raise ValueError(f"mpc: one velocity and one position limit per axis ({n_axes})")
+        self.reference = reference
+        self.horizon = int(horizon)
+        self.axes = [
+            AxisMPC(
+                horizon=horizon,
+                dt=dt,
+                q=q,
+                r=r,
+                accel_limit=accel_limit,
+                velocity_limit=float(velocity_limits[ax]),
+                position_limits=(float(position_limits[ax][0]), float(position_limits[ax][1])),
+                time_budget_s=settings.time_budget_s,
+                max_iter=settings.max_iter,
+                eps_abs=settings.eps_abs,
+                eps_rel=settings.eps_rel,
+                rho=settings.rho,
+                polish=settings.polish,
+                warm_start=settings.warm_start,
+                clock=clock,
+            )
+            for ax in range(n_axes)
+        ]
+        self._u_ref = np.empty(self.horizon)
+        self.solve_times: list[float] = []
+
+    @property
+    def failures(self) -> int:
+        """Solves that failed (infeasible, unbounded, iteration cap, error, limits broken)."""
+        return sum(a.failures for a in self.axes)
+
+    @property
+    def overruns(self) -> int:
+        """Solves that ran past the time budget."""
+        return sum(a.overruns for a in self.axes)
+
+    @property
+    def solves(self) -> int:
+        return sum(a.solves for a in self.axes)
+
+    def plan(
+        self, m: int, a: int, s: int, x0: FloatArray, theta: FloatArray, planned: FloatArray, out: FloatArray
+    ) -> bool:
+        """Fill ``out`` (n_axes, M) with the inputs for ticks ``s ..``; False when some axis braked."""
+        h = self.horizon
+        width = out.shape[1]
+        table = self.reference.at_ticks(m, m + h + 1)
+        ok = True
+        for ax, mpc in enumerate(self.axes):
+            th = theta[ax]
+            ref = table[ax]
+            t1 = max(float(th[0]), THETA1_MIN)
+            np.divide(ref[:h, 2] - th[1] * ref[:h, 1] - th[2], t1, out=self._u_ref)
+            res = mpc.solve(x0[ax], ref, th, u_ref=self._u_ref, u_fixed=planned[ax, : a - m], tick=m)
+            ok = ok and res.ok
+            out[ax, :] = res.u[s - m : s - m + width]
+        return ok

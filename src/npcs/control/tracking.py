@@ -45,6 +45,7 @@ __all__ = [
     "feedforward_fast",
     "integrator_update_fast",
     "integrator_update_plain",
+    "servo_gain",
     "servo_law_fast",
     "servo_law_plain",
 ]
@@ -136,6 +137,20 @@ def design_servo(
         dt=float(dt),
         theta=(float(theta[0]), float(theta[1]), float(theta[2])),
     )
+
+
+def servo_gain(q: tuple[float, float], q_integral: float, r: float, dt: float) -> FloatArray:
+    """:func:`design_servo`'s gain on the nominal model, kept in the gains' file cache (so a run
+    does not import scipy to get it)."""
+    from .lqr import cached_gain
+
+    key = (float(q[0]), float(q[1]), float(q_integral), float(r), float(dt))
+
+    def solve() -> tuple[float, ...]:
+        g = design_servo((key[0], key[1]), key[2], key[3], dt=key[4]).gain
+        return float(g[0]), float(g[1]), float(g[2])
+
+    return np.array(cached_gain("servo", key, solve, size=3))
 
 
 def feedforward(r_vel: float, r_acc: float, theta: FloatArray) -> float:

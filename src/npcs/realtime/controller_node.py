@@ -47,6 +47,8 @@ COUNT_SLOTS = (
     "horizon_overruns",
     "unanswered_states",
     "nonfinite_plans",
+    "mpc_infeasible",
+    "mpc_overruns",
     "hellos",
     "kernel_drops",
     *REJECT_REASONS,
@@ -190,7 +192,7 @@ class ControllerNode:
         self._counts_due = 0.0
 
     def _new_unit(self) -> ControlUnit:
-        return ControlUnit(self.cfg.controller, time_step=self.dt, reference=self.reference)
+        return ControlUnit.from_config(self.cfg, reference=self.reference)
 
     def _check(self, header: Header, pkt: Packet) -> str | None:
         """The controller's own checks on a state packet, before its number is recorded."""
@@ -246,7 +248,7 @@ class ControllerNode:
             self._newest_tick, self._t_newest = sp.tick, t_recv
         unit = self.unit
         n_rtt = unit.n_rtt
-        before = (unit.horizon_overruns, unit.old_states, unit.unanswered_states, unit.nonfinite_plans)
+        before = _unit_counts(unit)
         cp = unit.on_state(sp)
         seq = -1.0
         nbytes = 0
@@ -260,13 +262,8 @@ class ControllerNode:
             except OSError:
                 nbytes = -len(out)
         t_done = now()
-        after = (unit.horizon_overruns, unit.old_states, unit.unanswered_states, unit.nonfinite_plans)
-        for name, b, a in zip(
-            ("horizon_overruns", "old_states", "unanswered_states", "nonfinite_plans"),
-            before,
-            after,
-            strict=True,
-        ):
+        after = _unit_counts(unit)
+        for name, b, a in zip(UNIT_COUNTS, before, after, strict=True):
             if a != b:
                 self.log.add(name, a - b)
         rtt_sample = float(unit.last_rtt_sample) if unit.n_rtt != n_rtt else -1.0
@@ -356,6 +353,21 @@ def _never() -> Any:
     raise RuntimeError("the warm-up's control unit answered nothing")
 
 
+UNIT_COUNTS = (
+    "horizon_overruns",
+    "old_states",
+    "unanswered_states",
+    "nonfinite_plans",
+    "mpc_infeasible",
+    "mpc_overruns",
+)
+"""The control unit's counters the log keeps (summed over sessions)."""
+
+
+def _unit_counts(unit: ControlUnit) -> tuple[int, ...]:
+    return tuple(int(getattr(unit, name)) for name in UNIT_COUNTS)
+
+
 def controller_summary(rows: FloatArray, counts: dict[str, int]) -> dict[str, Any]:
     """What a controller's log says: packets, bytes, compute time and rejections."""
     from .clock import percentiles
@@ -376,6 +388,8 @@ def controller_summary(rows: FloatArray, counts: dict[str, int]) -> dict[str, An
         "horizon_overruns": counts.get("horizon_overruns", 0),
         "unanswered_states": counts.get("unanswered_states", 0),
         "nonfinite_plans": counts.get("nonfinite_plans", 0),
+        "mpc_infeasible": counts.get("mpc_infeasible", 0),
+        "mpc_overruns": counts.get("mpc_overruns", 0),
         "log_overflow": counts.get("overflow", 0),
         "hellos_sent": counts.get("hellos", 0),
         "kernel_drops": counts.get("kernel_drops", 0),

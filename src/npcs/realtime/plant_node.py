@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 
 from ..config import Config
 from ..control.compensator import DelayCompensator
-from ..control.lqr import axis_lqr_gain
+from ..control.unit import ideal_law
 from ..loop import PlantTick, TickOutcome
 from ..network.auth import ControllerGuard, PlantGuard, connect
 from ..network.wire import (
@@ -187,7 +187,6 @@ class PlantNode:
         dt = cfg.sim.time_step_s
         self.ref = ReferenceWindow(reference, dt, max(4096, 4 * (ctl.horizon + ctl.delay_margin)))
         self.comp = DelayCompensator.from_config(cfg, self.n_axes, brake_timeout_s=cfg.realtime.watchdog_s)
-        self.gain = np.asarray(axis_lqr_gain(ctl.q, ctl.r), dtype=float)
         self._inbox: list[tuple[ControlPacket, int, float]] = []
         self._last_sent = -1
         self._arrivals = np.full((2 * self.n_ticks + 1024, 4), np.nan)
@@ -283,8 +282,7 @@ class PlantNode:
             self.ideal,
             self.comp,
             self.ref,
-            self.gain,
-            cfg.plant.accel_limit_mps2,
+            ideal_law(cfg, self.ref, self.n_axes),
             cfg.sim.divergence_m,
         )
         clock = TickClock(epoch, cfg.sim.time_step_s, spin_s=cfg.realtime.spin_s)

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..config import Config
-from ..control.lqr import axis_lqr_gain
+from ..control.unit import law_gain
 from ..metrics import AXIS_NAMES, PER_AXIS, metrics_from_trace
 from ..model import NOMINAL_THETA
 from ..network.auth import REJECT_REASONS
@@ -99,9 +99,10 @@ def assemble(
         ticks_run=plant.ticks_run,
         diverged=plant.diverged,
         rtt_samples_ticks=view.rtt_samples,
-        lqr_gain=axis_lqr_gain(cfg.controller.q, cfg.controller.r),
+        lqr_gain=law_gain(cfg.controller, dt),
         counts=_counts(plant, view.csum),
         wall_time_s=wall_time_s,
+        compute_s=(view.csum.get("compute_time_p50_s"), view.csum.get("compute_time_p99_s")),
     )
     more: dict[str, Any] = {}
     if controller is None:  # only the controller's log knows these: unknown, not zero
@@ -125,6 +126,10 @@ _CONTROLLER_ONLY = (
     "horizon_overruns",
     "unanswered_states",
     "nonfinite_plans",
+    "mpc_infeasible",
+    "mpc_overruns",
+    "controller_compute_p50_s",
+    "controller_compute_p99_s",
 )
 
 
@@ -212,6 +217,8 @@ def _counts(plant: PlantRecord, csum: dict[str, Any]) -> dict[str, int | None]:
         "horizon_overruns": csum["horizon_overruns"],
         "unanswered_states": csum["unanswered_states"],
         "nonfinite_plans": csum["nonfinite_plans"],
+        "mpc_infeasible": csum["mpc_infeasible"],
+        "mpc_overruns": csum["mpc_overruns"],
         **plant.plant_counters,
     }
 

@@ -1,6 +1,7 @@
 # Shared pieces of the compiled rules: C imports, small helpers, blocked uniform draws.
 
-from libc.math cimport INFINITY, NAN, exp, expm1, fabs, floor, isfinite, sin, sqrt
+from libc.math cimport INFINITY, NAN, exp, expm1, fabs, floor, isfinite, log, sin, sqrt
+from posix.time cimport CLOCK_MONOTONIC, clock_gettime, timespec
 from libc.stdint cimport int64_t
 
 cimport numpy as cnp

@@ -1,10 +1,21 @@
 # The control unit at the controller: a state packet in, a window of future inputs out.
 #
-# In the order of the block diagram: measure the RTT from the plant's report, feed the
-# estimator, drop a state older than one answered (and, with answer_every = n, all but every
-# n-th new one), place the window around the predicted arrival tick inside the horizon, run
-# the predictor and the LQR over it from the inputs already sent, refuse a non-finite plan,
-# and remember what was sent.
+# In the order of the block diagram: measure the RTT from the plant's report, filter the
+# measurement (Kalman, optional), feed the estimator, drop a state older than one answered
+# (and, with answer_every = n, all but every n-th new one), bring the servo's integral to the
+# state's tick, place the window around the predicted arrival tick inside the horizon, run the
+# predictor and the law over it from the inputs already sent (or hand the same to the MPC
+# planner), refuse a non-finite plan, and remember what was sent. The time each answered state
+# takes is kept in a histogram.
+
+cdef enum:
+    COMPUTE_BINS = 3000  # 1 % wide, from 10 ns: up to 1e-8 e^30 s
+
+
+cdef inline double monotonic_s() noexcept nogil:
+    cdef timespec ts
+    clock_gettime(CLOCK_MONOTONIC, &ts)
+    return ts.tv_sec + 1e-9 * ts.tv_nsec
 
 cdef enum:
     RTT_BINS_MAX = 1 << 24
@@ -60,9 +71,28 @@ cdef class ControllerCore:
     """State and parameters of a control unit for ``n_axes`` axes sharing one RTT."""
 
     cdef public int n_axes, horizon, width, half, answer_every
-    cdef public bint use_estimator
+    cdef public bint use_estimator, servo, kalman
     cdef PlanFlags flags
-    cdef public double k1, k2, dt, alpha
+    cdef Law law
+    cdef public double k1, k2, k3, limit, dt, alpha
+    # the servo's integral of the position error, at tick z_tick (the newest fresh state)
+    cdef public object z, z_x1
+    cdef double[::1] zv
+    cdef double[::1] zx
+    cdef public i64 z_tick
+    # the Kalman filter: estimate and covariance at tick kf_tick
+    cdef public object kf_x, kf_p, kf_innovation, filtered
+    cdef double[:, ::1] kx
+    cdef double[:, :, ::1] kp
+    cdef double[:, ::1] kin
+    cdef double[:, ::1] frow
+    cdef public double kf_accel_std, kf_noise1, kf_noise2
+    cdef public i64 kf_tick, kf_skipped, kf_gap_ticks
+    # a planner in Python (the MPC) instead of the compiled law, and the compute times
+    cdef public object planner, buf_arr
+    cdef public object compute_hist
+    cdef i64[::1] chist
+    cdef public i64 n_compute
     cdef public EstimatorCore estimator
     cdef public object theta
     cdef double[:, ::1] th
@@ -99,6 +129,12 @@ cdef class ControllerCore:
         int baseline_ticks=1,
         double initial_rtt_s=0.0,
         double rtt_smoothing=1.0,
+        bint servo=False,
+        double accel_limit=INFINITY,
+        bint kalman=False,
+        double kalman_accel_std=0.02,
+        kalman_noise_std=(1e-3, 1e-3),
+        planner=None,
     ):
         if delay_margin > horizon or delay_margin < 1:
             raise ValueError(f"delay_margin ({delay_margin}) must be 1..horizon ({horizon})")
@@ -112,8 +148,45 @@ cdef class ControllerCore:
         self.flags.use_predictor = use_predictor
         self.flags.use_old_control = use_old_control
         self.flags.delayed_lqr = delayed_lqr
+        if servo and g.shape[0] < 3:
+            raise ValueError("the servo needs a gain (k1, k2, k3)")
         self.k1 = g[0]
         self.k2 = g[1]
+        self.k3 = g[2] if servo else 0.0
+        self.servo = servo
+        self.limit = accel_limit
+        self.law.k1 = self.k1
+        self.law.k2 = self.k2
+        self.law.k3 = self.k3
+        self.law.limit = accel_limit
+        self.law.servo = servo
+        self.z = np.zeros(n_axes)
+        self.z_x1 = np.zeros(n_axes)
+        self.zv = self.z
+        self.zx = self.z_x1
+        self.z_tick = -1
+        self.kalman = kalman
+        noise = np.maximum(np.asarray(kalman_noise_std, dtype=np.float64).ravel(), 1e-9)
+        if kalman_accel_std < 0 or noise.shape[0] != 2:
+            raise ValueError("kalman: accel_std >= 0 and noise_std (position, velocity) >= 0")
+        self.kf_accel_std = kalman_accel_std
+        self.kf_noise1 = noise[0]
+        self.kf_noise2 = noise[1]
+        self.kf_x = np.zeros((n_axes, 2))
+        self.kf_p = np.zeros((n_axes, 2, 2))
+        self.kf_innovation = np.zeros((n_axes, 2))
+        self.filtered = np.zeros((n_axes, 4))
+        self.kx = self.kf_x
+        self.kp = self.kf_p
+        self.kin = self.kf_innovation
+        self.frow = self.filtered
+        self.kf_tick = -1
+        self.kf_skipped = 0
+        self.kf_gap_ticks = 0
+        self.planner = planner
+        self.compute_hist = np.zeros(COMPUTE_BINS, dtype=np.int64)
+        self.chist = self.compute_hist
+        self.n_compute = 0
         self.dt = time_step
         self.alpha = rtt_smoothing
         self.use_estimator = use_estimator
@@ -138,7 +211,8 @@ cdef class ControllerCore:
         self.newest_state = -1
         self.fresh_states = 0
         self.buf_len = max(4 * (horizon + delay_margin), 1024)
-        self.buf = np.zeros((n_axes, self.buf_len))
+        self.buf_arr = np.zeros((n_axes, self.buf_len))
+        self.buf = self.buf_arr
         self.base = 0
         self.plan_end = 0
         self.plan_last = np.zeros(n_axes)
@@ -171,6 +245,148 @@ cdef class ControllerCore:
     def rtt_percentile(self, double q):
         """The ``q``-th percentile of the RTT samples [ticks] (numpy's linear method)."""
         return rtt_percentile(self, q)
+
+    def compute_percentile(self, double q):
+        """The ``q``-th percentile of the time an answered state took [s] (the centre of its 1 %
+        bin); NaN before the first."""
+        cdef i64 k, cum = 0
+        cdef double rank
+        if self.n_compute == 0:
+            return NAN
+        rank = (q / 100.0) * (self.n_compute - 1)
+        for k in range(COMPUTE_BINS):
+            cum += self.chist[k]
+            if cum > rank:
+                return 1e-8 * exp((k + 0.5) / 100.0)
+        return 1e-8 * exp(COMPUTE_BINS / 100.0)
+
+
+cdef inline void record_compute(ControllerCore c, double seconds) noexcept:
+    cdef i64 b = 0
+    if seconds > 1e-8:
+        b = <i64>(log(seconds / 1e-8) * 100.0)
+    if b >= COMPUTE_BINS:
+        b = COMPUTE_BINS - 1
+    if b < 0:
+        b = 0
+    c.chist[b] += 1
+    c.n_compute += 1
+
+
+cdef inline double ctrl_sent(ControllerCore c, int ax, i64 j, double fallback) noexcept:
+    """The input sent for tick ``j`` as the plant would hold it (clamped), or ``fallback``."""
+    if j >= c.base and j < c.plan_end and j - c.base < c.buf_len:
+        return clamp_limit(c.buf[ax, j - c.base], c.limit)
+    return fallback
+
+
+cdef void kalman_axis(ControllerCore c, int ax, i64 m, double* y, double u_last, double t1, double t2, double t3) noexcept:
+    """Predict axis ``ax`` from kf_tick to ``m`` (the inputs sent for the ticks between, the
+    plant's report for the last), then correct with ``y``; Joseph form (control/kalman.py)."""
+    cdef double p12, p22, g1, g2, w, na, nb, nd, r1, r2, n1, n2, sa, sd, det, ia, ib, idd
+    cdef double k11, k12, k21, k22, m11, m12, m21, m22, t11, t12, t21, t22, pa, pb, pb2, pd
+    cdef double qa = c.kf_accel_std * c.kf_accel_std
+    cdef double x1 = c.kx[ax, 0]
+    cdef double x2 = c.kx[ax, 1]
+    cdef double a = c.kp[ax, 0, 0]
+    cdef double b = c.kp[ax, 0, 1]
+    cdef double d = c.kp[ax, 1, 1]
+    cdef double u
+    cdef i64 j
+    zoh_coefficients(t2, c.dt, &p12, &p22, &g1, &g2)
+    for j in range(c.kf_tick, m):
+        u = u_last if j == m - 1 else ctrl_sent(c, ax, j, u_last)
+        w = t1 * u + t3
+        x1 = x1 + p12 * x2 + g1 * w
+        x2 = p22 * x2 + g2 * w
+        na = a + 2.0 * p12 * b + p12 * p12 * d + qa * g1 * g1
+        nb = p22 * b + p12 * p22 * d + qa * g1 * g2
+        nd = p22 * p22 * d + qa * g2 * g2
+        a = na
+        b = nb
+        d = nd
+    r1 = c.kf_noise1 * c.kf_noise1
+    r2 = c.kf_noise2 * c.kf_noise2
+    n1 = y[0] - x1
+    n2 = y[1] - x2
+    sa = a + r1
+    sd = d + r2
+    det = sa * sd - b * b
+    ia = sd / det
+    ib = -b / det
+    idd = sa / det
+    k11 = a * ia + b * ib
+    k12 = a * ib + b * idd
+    k21 = b * ia + d * ib
+    k22 = b * ib + d * idd
+    c.kx[ax, 0] = x1 + k11 * n1 + k12 * n2
+    c.kx[ax, 1] = x2 + k21 * n1 + k22 * n2
+    m11 = 1.0 - k11
+    m12 = -k12
+    m21 = -k21
+    m22 = 1.0 - k22
+    t11 = m11 * a + m12 * b
+    t12 = m11 * b + m12 * d
+    t21 = m21 * a + m22 * b
+    t22 = m21 * b + m22 * d
+    pa = t11 * m11 + t12 * m12 + k11 * k11 * r1 + k12 * k12 * r2
+    pb = t11 * m21 + t12 * m22 + k11 * k21 * r1 + k12 * k22 * r2
+    pb2 = t21 * m11 + t22 * m12 + k21 * k11 * r1 + k22 * k12 * r2
+    pd = t21 * m21 + t22 * m22 + k21 * k21 * r1 + k22 * k22 * r2
+    c.kp[ax, 0, 0] = pa
+    c.kp[ax, 0, 1] = 0.5 * (pb + pb2)
+    c.kp[ax, 1, 0] = 0.5 * (pb + pb2)
+    c.kp[ax, 1, 1] = pd
+    c.kin[ax, 0] = n1
+    c.kin[ax, 1] = n2
+
+
+cdef bint ctrl_filter(ControllerCore c, i64 m, double[:, ::1] samples) noexcept:
+    """Filter the state of tick ``m`` into ``c.frow`` (x1, x2, x2 of tick m - 1 or NaN, the
+    input reported); False for a state not newer than the filter's (skipped, counted)."""
+    cdef int ax
+    cdef double x2_before
+    if m <= c.kf_tick:
+        c.kf_skipped += 1
+        return False
+    for ax in range(c.n_axes):
+        x2_before = c.kx[ax, 1]
+        if c.kf_tick < 0:
+            c.kx[ax, 0] = samples[ax, 0]
+            c.kx[ax, 1] = samples[ax, 1]
+            c.kp[ax, 0, 0] = c.kf_noise1 * c.kf_noise1
+            c.kp[ax, 0, 1] = 0.0
+            c.kp[ax, 1, 0] = 0.0
+            c.kp[ax, 1, 1] = c.kf_noise2 * c.kf_noise2
+        else:
+            kalman_axis(c, ax, m, &samples[ax, 0], samples[ax, 3], c.th[ax, 0], c.th[ax, 1], c.th[ax, 2])
+        c.frow[ax, 0] = c.kx[ax, 0]
+        c.frow[ax, 1] = c.kx[ax, 1]
+        c.frow[ax, 2] = x2_before if c.kf_tick == m - 1 else NAN
+        c.frow[ax, 3] = samples[ax, 3]
+    if c.kf_tick >= 0:
+        c.kf_gap_ticks += m - c.kf_tick - 1
+    c.kf_tick = m
+    return True
+
+
+cdef int ctrl_integrate(ControllerCore c, i64 m, double[:, ::1] state, ReferenceWindow ref) except -1:
+    """Bring the servo's integral from z_tick to tick ``m`` (a fresh state): the position of
+    z_tick held through a gap, the inputs sent for its ticks and the one the plant reports for
+    the last."""
+    cdef int ax
+    cdef i64 j
+    cdef double u
+    if c.z_tick >= 0 and m > c.z_tick:
+        ref.ensure(c.z_tick, m)
+        for ax in range(c.n_axes):
+            for j in range(c.z_tick, m):
+                u = state[ax, 3] if j == m - 1 else ctrl_sent(c, ax, j, state[ax, 3])
+                c.zv[ax] = law_integrate(&c.law, c.zv[ax], c.zx[ax], u, ref.tv[ax, j - ref.base, REF_POS], c.dt)
+    for ax in range(c.n_axes):
+        c.zx[ax] = state[ax, 0]
+    c.z_tick = m
+    return 0
 
 
 cdef int ctrl_rtt(ControllerCore c, i64 ans, i64 arr) except -1:
@@ -274,16 +490,26 @@ cdef bint ctrl_on_state(
     cdef double* planned
     cdef bint finite = True
     cdef int width = c.width
+    cdef double t0 = monotonic_s()
+    cdef double[:, ::1] state = samples
     # 1. RTT: the plant reports the newest packet it holds and the tick it arrived
     ctrl_rtt(c, ans, arr)
-    # 2. estimator: every packet carries one regression sample per axis
-    if c.estimator is not None:
+    # 2. the filter (a reordered state is skipped), then the estimator: every packet carries
+    #    one regression sample per axis, filtered when there is a filter
+    if c.kalman:
+        if ctrl_filter(c, m, samples):
+            state = c.frow
+            if c.estimator is not None:
+                est_observe(c.estimator, m, state)
+    elif c.estimator is not None:
         est_observe(c.estimator, m, samples)
     if m <= c.newest_state:
         c.old_states += 1
         return False
     c.newest_state = m
     c.fresh_states += 1
+    if c.servo:
+        ctrl_integrate(c, m, state, ref)
     if (c.fresh_states - 1) % c.answer_every != 0:
         c.unanswered_states += 1
         return False
@@ -294,15 +520,23 @@ cdef bint ctrl_on_state(
         a = a_max
         c.horizon_overruns += 1
     s = a - c.half if a - c.half > m else m
-    # 4. predictor + LQR over the horizon
+    # 4. predictor + law over the horizon (or the planner: the same inputs, its own rule)
     planned = ctrl_planned(c, m, a)
-    ref.ensure(m, s + width)
-    for ax in range(c.n_axes):
-        plan_axis(
-            samples[ax, 0], samples[ax, 1], c.th[ax, 0], c.th[ax, 1], c.th[ax, 2], c.k1, c.k2, c.dt,
-            c.flags, m, a, s, planned + ax * c.buf_len, &ref.tv[ax, 0, 0], ref.base, ref.tv.shape[2],
-            &c.ov[ax, 0], width,
+    if c.planner is not None:
+        c.planner.plan(
+            m, a, s, np.array(state[:, :2]), np.array(c.th),
+            c.buf_arr[:, m - c.base : a - c.base], c.out,
         )
+    else:
+        ref.ensure(m, s + width)
+        if c.servo and ref.tv.shape[2] < 3:
+            raise ValueError("the servo needs the reference's acceleration (a third column)")
+        for ax in range(c.n_axes):
+            plan_axis(
+                state[ax, 0], state[ax, 1], c.zv[ax], c.th[ax, 0], c.th[ax, 1], c.th[ax, 2], &c.law,
+                c.dt, c.flags, m, a, s, planned + ax * c.buf_len, &ref.tv[ax, 0, 0], ref.base,
+                ref.tv.shape[2], &c.ov[ax, 0], width,
+            )
     for ax in range(c.n_axes):
         for j in range(width):
             if not isfinite(c.ov[ax, j]):
@@ -321,4 +555,5 @@ cdef bint ctrl_on_state(
     c.a = a
     c.s = s
     c.packets_sent += 1
+    record_compute(c, monotonic_s() - t0)
     return True

@@ -38,7 +38,7 @@ cdef class MetricsCore:
     cdef double sq[2]
     cdef double ref_sq[2]
     cdef double ideal_ref_sq[2]
-    cdef public double max_err
+    cdef public double max_err, ref_max, ideal_ref_max
     cdef double[:, ::1] sq_axes  # (n_axes, 2)
     cdef double[::1] max_axes
     cdef double theta_sq[3][2]
@@ -75,6 +75,8 @@ cdef class MetricsCore:
         self.ref_sq[0] = self.ref_sq[1] = 0.0
         self.ideal_ref_sq[0] = self.ideal_ref_sq[1] = 0.0
         self.max_err = -INFINITY
+        self.ref_max = -INFINITY
+        self.ideal_ref_max = -INFINITY
         self.sq_axes = np.zeros((n_axes, 2))
         self.max_axes = np.full(n_axes, -INFINITY)
         for i in range(3):
@@ -119,6 +121,8 @@ cdef class MetricsCore:
             "ref_sq": self.ref_sq[0] + self.ref_sq[1],
             "ideal_ref_sq": self.ideal_ref_sq[0] + self.ideal_ref_sq[1],
             "max_err": self.max_err,
+            "ref_max": self.ref_max,
+            "ideal_ref_max": self.ideal_ref_max,
             "sq_axes": [self.sq_axes[i, 0] + self.sq_axes[i, 1] for i in range(self.n_axes)],
             "max_axes": [self.max_axes[i] for i in range(self.n_axes)],
             "theta_sq": [self.theta_sq[i][0] + self.theta_sq[i][1] for i in range(3)],
@@ -187,6 +191,12 @@ cdef void metrics_add(MetricsCore mc, double* row) noexcept:
     dist = sqrt(e2)
     if mc.max_err == mc.max_err and (dist > mc.max_err or dist != dist):
         mc.max_err = dist
+    dist = sqrt(ref2)
+    if mc.ref_max == mc.ref_max and (dist > mc.ref_max or dist != dist):
+        mc.ref_max = dist
+    dist = sqrt(iref2)
+    if mc.ideal_ref_max == mc.ideal_ref_max and (dist > mc.ideal_ref_max or dist != dist):
+        mc.ideal_ref_max = dist
     for w in range(N_WINDOWS):
         if j < mc.bounds[w + 1]:
             neumaier(&mc.win_sq[w][0], &mc.win_sq[w][1], e2)

@@ -21,8 +21,9 @@ cdef class AxisEngine:
     cdef public MetricsCore metrics
     cdef public ReferenceWindow ref
     cdef public PlantSide side
+    cdef public IdealLaw ideal
     cdef public EventHeap heap
-    cdef public double dt, limit, divergence, k1, k2, state_size, control_size
+    cdef public double dt, limit, divergence, state_size, control_size
     cdef public double x1, x2, xi1, xi2
     cdef public i64 ticks_run, state_delivered, control_delivered, control_bytes, ring_overwritten
     cdef public bint diverged
@@ -52,13 +53,12 @@ cdef class AxisEngine:
         double time_step,
         double accel_limit,
         double divergence,
-        ideal_gain,
+        IdealLaw ideal,
         int state_size,
         int control_size,
         initial_state=(0.0, 0.0),
         i64 ring_ticks=65536,
     ):
-        g = np.asarray(ideal_gain, dtype=np.float64).ravel()
         self.ctrl = ctrl
         self.comp = comp
         self.forward = forward
@@ -70,8 +70,7 @@ cdef class AxisEngine:
         self.dt = time_step
         self.limit = accel_limit
         self.divergence = divergence
-        self.k1 = g[0]
-        self.k2 = g[1]
+        self.ideal = ideal
         self.state_size = state_size
         self.control_size = control_size
         self.x1, self.x2 = (float(v) for v in initial_state)
@@ -194,10 +193,10 @@ cdef int deliver_state(AxisEngine e, i64 m, double t_ev) except -1:
 cdef int axis_tick(AxisEngine e, i64 k, double* noise, double* coef, double* theta, double* row) except -1:
     cdef double t = k * e.dt
     cdef double y[2]
-    cdef double yi1, yi2, arrival, fb_delay, u, ui, r1, r2, t_ev, t_sent
+    cdef double yi[2]
+    cdef double arrival, fb_delay, u, ui, r1, t_ev, t_sent
     cdef i64 slot, kind, idx
     cdef Py_ssize_t i, p
-    cdef double* rr
     # 1. sample and send the state
     y[0] = e.x1 + noise[0]
     y[1] = e.x2 + noise[1]
@@ -234,13 +233,11 @@ cdef int axis_tick(AxisEngine e, i64 k, double* noise, double* coef, double* the
     comp_input(e.comp, k, &y[1])
     u = e.comp.uv[0]
     # the ideal twin, on the same noise
+    yi[0] = e.xi1 + noise[0]
+    yi[1] = e.xi2 + noise[1]
+    e.ideal.compute(k, yi, 2, e.ref, &ui)
     e.ref.ensure(k, k + 1)
-    rr = &e.ref.tv[0, k - e.ref.base, 0]
-    r1 = rr[0]
-    r2 = rr[1]
-    yi1 = e.xi1 + noise[0]
-    yi2 = e.xi2 + noise[1]
-    ui = ideal_input(yi1, yi2, r1, r2, e.k1, e.k2, e.limit)
+    r1 = e.ref.tv[0, k - e.ref.base, 0]
     # the trace row
     row[0] = t
     row[1] = e.x1
@@ -267,6 +264,7 @@ cdef int axis_tick(AxisEngine e, i64 k, double* noise, double* coef, double* the
     axis_step(&e.x1, &e.x2, coef[0], coef[1], coef[2], coef[3], coef[4], coef[5], u)
     axis_step(&e.xi1, &e.xi2, coef[0], coef[1], coef[2], coef[3], coef[4], coef[5], ui)
     plant_applied(e.side, e.comp, y, 2, &e.comp.uv[0], False)
+    e.ideal.applied(yi, 2, &ui)
     if not fabs(row[1] - row[3]) <= e.divergence:  # NaN counts as diverged
         e.diverged = True
     return 0

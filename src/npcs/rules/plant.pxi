@@ -6,7 +6,9 @@
 #   2. offer the packets that arrived to the compensator;
 #   3. apply the compensator's input; the plant (which may brake on its own limits) reports
 #      what it applied, and the next state packet carries that.
-# The ideal twin runs locally on the same schedule and noise with u = -K (y - r), clamped.
+# The ideal twin runs locally on the same schedule and noise with the same controller and no
+# network: the paper's u = -K (y - r), clamped, or (servo, filter, MPC) a control unit that
+# answers each state at once, its window's first input applied (IdealLaw).
 
 
 cdef enum:
@@ -70,18 +72,81 @@ cdef inline double ideal_input(double y1, double y2, double r1, double r2, doubl
     return clamp_limit(u, limit)
 
 
-def ideal_inputs(y, ref_k, gain, double limit):
-    """The ideal loop's inputs (n_axes,) for measurements ``y`` (n_axes, 2) and the reference
-    of this tick ``ref_k`` (n_axes, >= 2)."""
-    cdef double[:, ::1] yv = np.ascontiguousarray(y, dtype=np.float64)
-    cdef double[:, ::1] rv = np.ascontiguousarray(ref_k, dtype=np.float64)
-    cdef double[::1] g = np.ascontiguousarray(gain, dtype=np.float64).ravel()
-    out = np.empty(yv.shape[0])
-    cdef double[::1] ov = out
-    cdef Py_ssize_t ax
-    for ax in range(yv.shape[0]):
-        ov[ax] = ideal_input(yv[ax, 0], yv[ax, 1], rv[ax, 0], rv[ax, 1], g[0], g[1], limit)
-    return out
+cdef class IdealLaw:
+    """The ideal loop's controller for ``n_axes`` axes.
+
+    ``unit`` None: the paper's law ``u = -K (y - r)``, clamped at ``limit``. Otherwise a
+    control unit (the same kind, tracking and filter as the networked one) that sees every
+    state of the ideal twin at once, with no delay: its window starts at the state's tick and
+    its first input is applied (clamped); with no answer (a non-finite plan) the last input
+    is held. Both are the same law: at zero delay the predictor has nothing to predict.
+    """
+
+    cdef public ControllerCore unit
+    cdef public int n_axes
+    cdef public double k1, k2, limit
+    cdef public object y2_prev, u_prev, samples, last
+    cdef double[::1] y2p
+    cdef double[::1] up
+    cdef double[::1] lastv
+    cdef double[:, ::1] sm
+
+    def __init__(self, int n_axes, gain, double limit, ControllerCore unit=None):
+        g = np.asarray(gain, dtype=np.float64).ravel()
+        self.n_axes = n_axes
+        self.k1 = g[0]
+        self.k2 = g[1]
+        self.limit = limit
+        self.unit = unit
+        self.y2_prev = np.zeros(n_axes)
+        self.u_prev = np.zeros(n_axes)
+        self.last = np.zeros(n_axes)
+        self.samples = np.zeros((n_axes, 4))
+        self.y2p = self.y2_prev
+        self.up = self.u_prev
+        self.lastv = self.last
+        self.sm = self.samples
+
+    cdef int compute(self, i64 k, double* y, int stride, ReferenceWindow ref, double* out) except -1:
+        cdef int ax
+        cdef double* r
+        if self.unit is None:
+            ref.ensure(k, k + 1)
+            for ax in range(self.n_axes):
+                r = &ref.tv[ax, k - ref.base, 0]
+                out[ax] = ideal_input(y[ax * stride], y[ax * stride + 1], r[0], r[1], self.k1, self.k2, self.limit)
+            return 0
+        for ax in range(self.n_axes):
+            self.sm[ax, 0] = y[ax * stride]
+            self.sm[ax, 1] = y[ax * stride + 1]
+            self.sm[ax, 2] = self.y2p[ax]
+            self.sm[ax, 3] = self.up[ax]
+        if ctrl_on_state(self.unit, k, self.sm, -1, -1, ref):
+            for ax in range(self.n_axes):
+                self.lastv[ax] = clamp_limit(self.unit.ov[ax, 0], self.limit)
+        for ax in range(self.n_axes):
+            out[ax] = self.lastv[ax]
+        return 0
+
+    cdef void applied(self, double* y, int stride, double* u) noexcept:
+        cdef int ax
+        for ax in range(self.n_axes):
+            self.y2p[ax] = y[ax * stride + 1]
+            self.up[ax] = u[ax]
+
+    def inputs(self, i64 k, y, ReferenceWindow ref):
+        """The ideal inputs (n_axes,) for the ideal twin's measurement ``y`` (n_axes, >= 2) at tick k."""
+        cdef double[:, ::1] yv = np.ascontiguousarray(y, dtype=np.float64)
+        out = np.empty(self.n_axes)
+        cdef double[::1] ov = out
+        self.compute(k, &yv[0, 0], yv.shape[1], ref, &ov[0])
+        return out
+
+    def record_applied(self, y, u):
+        """After the ideal twin stepped: its measurement and the input it held, for the next state."""
+        cdef double[:, ::1] yv = np.ascontiguousarray(y, dtype=np.float64)
+        cdef double[::1] uv = np.ascontiguousarray(u, dtype=np.float64)
+        self.applied(&yv[0, 0], yv.shape[1], &uv[0])
 
 
 cdef inline void axis_step(double* x1, double* x2, double phi12, double phi22, double g1, double g2, double t1, double t3, double u) noexcept nogil:

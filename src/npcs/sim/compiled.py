@@ -16,6 +16,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..config import Config
+from ..control.unit import ideal_law
 from ..network.wire import control_packet_size, state_packet_size
 from ..plants.axis import AxisTables
 from ..reference import make_reference
@@ -63,7 +64,7 @@ def simulate_compiled(
         time_step=cfg.sim.time_step_s,
         accel_limit=cfg.plant.accel_limit_mps2,
         divergence=cfg.sim.divergence_m,
-        ideal_gain=np.asarray(parts.unit.gain),
+        ideal=ideal_law(cfg, parts.reference, 1),
         state_size=state_packet_size(1),
         control_size=control_packet_size(1, cfg.controller.delay_margin),
         initial_state=cfg.plant.initial_state,

@@ -25,6 +25,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..config import Config
+from ..control.unit import ideal_law
 from ..loop import PlantTick, TickOutcome
 from ..network.wire import TAG_SIZE, ControlPacket, StatePacket, decode, encode
 from ..plants import make_plants
@@ -89,8 +90,8 @@ def simulate_objects(
     plant, ideal, reference = make_plants(cfg, cfg.n_ticks)
     parts = build_parts(cfg, reference, plant.n_axes, trace or TraceRequest())
     tick = PlantTick(
-        plant, ideal, parts.comp, parts.reference, np.asarray(parts.unit.gain),
-        cfg.plant.accel_limit_mps2, cfg.sim.divergence_m,
+        plant, ideal, parts.comp, parts.reference, ideal_law(cfg, parts.reference, plant.n_axes),
+        cfg.sim.divergence_m,
     )  # fmt: skip
     try:
         ticks_run, diverged, tally = _run(cfg, parts, tick, progress)

@@ -70,7 +70,7 @@ def build_parts(cfg: Config, reference: Reference, n_axes: int, trace: TraceRequ
     dt = cfg.sim.time_step_s
     ctl = cfg.controller
     window = ReferenceWindow(reference, dt, max(4 * (ctl.horizon + ctl.delay_margin), CHUNK_TICKS))
-    unit = ControlUnit(ctl, time_step=dt, reference=window)
+    unit = ControlUnit.from_config(cfg, reference=window)
     forward, feedback = make_channels(cfg)
     acc = MetricsCore(
         n_axes,
@@ -116,7 +116,12 @@ def finish_metrics(
         "unanswered_states": unit.unanswered_states,
         "nonfinite_plans": unit.nonfinite_plans,
         "nonfinite_inputs": comp.nonfinite_inputs,
+        "mpc_infeasible": unit.mpc_infeasible,
+        "mpc_overruns": unit.mpc_overruns,
     }
+    compute = (
+        (unit.compute_percentile(50.0), unit.compute_percentile(99.0)) if unit.n_compute else (None, None)
+    )
     p95 = unit.rtt_percentile(95.0) if unit.n_rtt else None
     return build_metrics(
         parts.metrics.sums(),
@@ -129,4 +134,5 @@ def finish_metrics(
         lqr_gain=np.asarray(unit.gain),
         wall_time_s=wall_time_s,
         plant_counters=plant_counters,
+        compute_s=compute,
     )
