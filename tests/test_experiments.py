@@ -189,9 +189,17 @@ def test_reproduce_end_to_end(tmp_path: Path) -> None:
     from npcs.experiments.paper import ARM, BEYOND, EXPERIMENTS
 
     assert {r["experiment"] for r in rows} == {*EXPERIMENTS, *BEYOND, ARM}
-    for f in ("arm.png", "arm_paths.png", "arm_paths_long.png"):
+    for f in ("arm.png", "arm_paths.png", "arm_paths_long.png", "controllers.png", "controllers_arm.png"):
         assert (out / f).stat().st_size > 0, f
     md = (out / "report.md").read_text()
+    # the controllers section: every controller of the quick plan, the targets judged or "not run"
+    section = md.split("## Controllers that follow the path", 1)[1].split("\n## ", 1)[0]
+    for label in ("lqr (paper)", "lqr servo", "servo + kalman"):
+        assert f"| axis | {label} |" in section, label
+    assert "| arm | servo + kalman |" in section
+    targets = section.split("### Targets", 1)[1]
+    assert targets.count("| met |") + targets.count("| missed |") >= 4
+    assert "| not run |" in targets  # the quick plan leaves the MPC to the full one
     for claim in ("estimator", "predictor", "delay", "bandwidth", "margin", "loss", "features", "lambda"):
         assert claim in md
     html = (out / "report.html").read_text()

@@ -17,6 +17,7 @@ from .store import RunSpec
 __all__ = [
     "ARM",
     "BEYOND",
+    "CONTROLLERS",
     "ESTIMATORS",
     "EXPERIMENTS",
     "FEATURES",
@@ -37,6 +38,9 @@ class Scale:
     lambdas: tuple[float, ...] = (0.9, 0.95, 0.98, 0.99, 0.995, 0.999)
     extra_delays_s: tuple[float, ...] = (0.0, 0.01, 0.025, 0.05, 0.1, 0.2)
     extra_jitters_s: tuple[float, ...] = (0.0, 0.01, 0.025, 0.05, 0.1)
+    mpc: bool = True
+    """The MPC in the controllers experiment (a run costs about 10 s of OSQP solves: the quick
+    plan leaves it to the full one)."""
 
 
 QUICK = Scale(
@@ -44,6 +48,7 @@ QUICK = Scale(
     delays_s=(0.05, 0.1, 0.125, 0.15, 0.2),
     margins=(1, 2, 4, 8, 16, 32),
     losses=(0.0, 0.1, 0.25, 0.4),
+    mpc=False,
 )
 FULL = Scale(
     seeds=20,
@@ -76,8 +81,18 @@ BEYOND = (
     "delay-delayed-lqr",
     "gap-delay",
     "gap-jitter",
+    "controllers",
+    "controllers-arm",
 )
 ARM = "arm"  # the UR5 in MuJoCo, a 0.1 m circle in 3-D (needs the [robot] extra)
+CONTROLLERS: dict[str, tuple[str, ...]] = {
+    "lqr (paper)": (),
+    "lqr servo": ("controller.tracking=servo",),
+    "servo + kalman": ("controller.tracking=servo", "controller.state_filter=kalman"),
+    "mpc": ("controller.kind=mpc",),
+}
+"""Beyond the paper: controllers that follow the path (experiments 'controllers' on the axis and
+'controllers-arm' on the UR5; docs/controllers.md)."""
 LONG_DELAYS_S = (0.25, 0.3)  # past the paper's range: RTTs of 0.5 and 0.6 s
 
 DELAYED_LQR: tuple[str, ...] = ("controller.use_predictor=false", "controller.without_predictor=delayed_lqr")
@@ -197,11 +212,24 @@ def paper_plan(
                 ["network.forward.delay.kind=sines", "network.feedback.delay.kind=sines"] if j > 0 else []
             )
             add("gap-jitter", "extra_jitter_s", j, [*GAP_BASE, *jitter, *_both("delay.variation_s", j)], seed)
+        for label, extra_c in CONTROLLERS.items():
+            if scale.mpc or "controller.kind=mpc" not in extra_c:
+                add("controllers", "controller", label, list(extra_c), seed, trace=first)
     if arm:
         for seed in range(first_seed, first_seed + scale.arm_seeds):
             first = seed == first_seed
             add(ARM, "estimator", "1 tick (paper)", ["plant.kind=ur5"], seed, trace=first)
             add(ARM, "estimator", "25 ticks", ["plant.kind=ur5", *LONG_BASELINE], seed, trace=first)
+            for label, extra_c in CONTROLLERS.items():
+                if label == "servo + kalman" or label.startswith("lqr (") or scale.mpc:
+                    add(
+                        "controllers-arm",
+                        "controller",
+                        label,
+                        ["plant.kind=ur5", *extra_c],
+                        seed,
+                        trace=first,
+                    )
     return specs
 
 

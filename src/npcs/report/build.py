@@ -15,6 +15,7 @@ from ..experiments.claims import Claim, beyond_findings, evaluate_claims, margin
 from ..experiments.stats import FULL_SEEDS, column, group, summarise
 from ..experiments.store import read_table
 from ..result import read_trace
+from . import controllers as _controllers
 from .figures import FIGURES, draw_all
 from .page import Page
 
@@ -190,6 +191,9 @@ def build_report(
         return read_trace(out / "traces" / f"{rid}.parquet")
 
     drawn = draw_all(rows, out, load, margins=margins, forgetting_factor=base.controller.forgetting_factor)
+    from .figures import _plt
+
+    drawn += _controllers.draw(_plt(), rows, out, load)
     claims = evaluate_claims(rows, base)
 
     page = Page(title)
@@ -224,6 +228,7 @@ def build_report(
         page.heading("Beyond the paper")
         page.table(["finding", "verdict", "this run"], [[c.paper, c.verdict, c.evidence] for c in beyond])
         page.bullets([f"{c.key}: {c.criterion}" for c in beyond])
+    _controllers.section(page, rows)
     rt = realtime_claims(rows)
     if rt:
         page.heading("Real time over the testbed")
@@ -242,7 +247,7 @@ def build_report(
                 page.table(header, body)
     page.heading("Figures")
     for file in drawn:
-        page.image(file, FIGURES.get(file, file))
+        page.image(file, FIGURES.get(file, _controllers.FIGURES.get(file, file)))
     page.heading("Tables")
     for exp, heading in _TABLES:
         if group(rows, exp):
