@@ -40,7 +40,7 @@ MUTANTS = [
     (12, "plant.pxi", "        out[4 * ax + 3] = ps.up[ax]", "after", "if _MUT == 12: out[4 * ax + 3] = 0.0", "state packet samples"),
     (13, "predictor.pxi", "    return clamp_limit(u, L.limit)", "before", "if _MUT == 13: u = 1.01 * u", "servo law"),
     (14, "predictor.pxi", "    return z + dz", "before", "if _MUT == 14: dz = 1.01 * dz", "servo integral"),
-    (15, "controller.pxi", "    c.kx[ax, 0] = x1 + k11 * n1 + k12 * n2", "before", "if _MUT == 15: n1 = 1.01 * n1", "Kalman correction"),
+    (15, "controller.pxi", "    x[0] = x[0] + k11 * n1 + k12 * n2", "before", "if _MUT == 15: n1 = 1.01 * n1", "Kalman correction"),
     (16, "controller.pxi", "            state = c.frow", "after", "if _MUT == 16: c.frow[0, 1] = 1.01 * c.frow[0, 1]", "filtered state used"),
 ]  # fmt: skip
 """(number, file, anchor line, before/after, inserted line, the rule). Each mutant must change

@@ -21,18 +21,16 @@ little to an estimate that already holds a newer one; the controller answers onl
 states anyway.
 
 Two forms compute the same step: :func:`kalman_observe_plain`, readable numpy, and
-:func:`kalman_observe_fast`, compiled scalar code; tests hold them to 1e-12.
+:func:`kalman_observe_fast`, the compiled rule the control unit runs; tests hold them to 1e-12.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
-from numba import njit
 from numpy.typing import NDArray
 
 from ..model import linear_model, zoh_coefficients
-from ._zoh_numba import _zoh
+from ..rules import kalman_observe
 
 __all__ = [
     "DEFAULT_ACCEL_STD",
@@ -86,6 +84,8 @@ def steady_state_gain(
     """
     phi, _ = linear_model(np.asarray(theta, dtype=float), dt)
     r = np.diag(np.maximum(np.asarray(noise_std, dtype=float), NOISE_FLOOR) ** 2)
+    import scipy.linalg
+
     p = scipy.linalg.solve_discrete_are(phi.T, np.eye(2), process_noise(theta, dt, accel_std), r)
     return np.asarray(p @ np.linalg.inv(p + r)), np.asarray(p)
 
@@ -135,77 +135,9 @@ def kalman_observe_plain(
     innovation[:2] = nu
 
 
-@njit(cache=True, nogil=True)
-def kalman_observe_fast(
-    x: FloatArray,
-    p: FloatArray,
-    y: FloatArray,
-    inputs: FloatArray,
-    theta: FloatArray,
-    dt: float,
-    accel_std: float,
-    noise_std: FloatArray,
-    innovation: FloatArray,
-) -> None:  # pragma: no cover - compiled; tested against kalman_observe_plain
-    """Compiled form of :func:`kalman_observe_plain`, same arguments and result."""
-    p12, p22, g1, g2 = _zoh(theta[1], dt)
-    t1 = theta[0]
-    t3 = theta[2]
-    qa = accel_std * accel_std
-    x1 = x[0]
-    x2 = x[1]
-    a = p[0, 0]
-    b = p[0, 1]
-    d = p[1, 1]
-    for k in range(inputs.shape[0]):
-        w = t1 * inputs[k] + t3
-        x1 = x1 + p12 * x2 + g1 * w
-        x2 = p22 * x2 + g2 * w
-        # P <- Phi P Phi' + q g g', Phi = [[1, p12], [0, p22]]
-        na = a + 2.0 * p12 * b + p12 * p12 * d + qa * g1 * g1
-        nb = p22 * b + p12 * p22 * d + qa * g1 * g2
-        nd = p22 * p22 * d + qa * g2 * g2
-        a = na
-        b = nb
-        d = nd
-    s1 = noise_std[0] if noise_std[0] > 1e-9 else 1e-9
-    s2 = noise_std[1] if noise_std[1] > 1e-9 else 1e-9
-    r1 = s1 * s1
-    r2 = s2 * s2
-    n1 = y[0] - x1
-    n2 = y[1] - x2
-    # S = P + R, K = P S^-1
-    sa = a + r1
-    sd = d + r2
-    det = sa * sd - b * b
-    ia = sd / det
-    ib = -b / det
-    idd = sa / det
-    k11 = a * ia + b * ib
-    k12 = a * ib + b * idd
-    k21 = b * ia + d * ib
-    k22 = b * ib + d * idd
-    x[0] = x1 + k11 * n1 + k12 * n2
-    x[1] = x2 + k21 * n1 + k22 * n2
-    # Joseph form (I - K) P (I - K)' + K R K'
-    m11 = 1.0 - k11
-    m12 = -k12
-    m21 = -k21
-    m22 = 1.0 - k22
-    t11 = m11 * a + m12 * b
-    t12 = m11 * b + m12 * d
-    t21 = m21 * a + m22 * b
-    t22 = m21 * b + m22 * d
-    pa = t11 * m11 + t12 * m12 + k11 * k11 * r1 + k12 * k12 * r2
-    pb = t11 * m21 + t12 * m22 + k11 * k21 * r1 + k12 * k22 * r2
-    pb2 = t21 * m11 + t22 * m12 + k21 * k11 * r1 + k22 * k12 * r2
-    pd = t21 * m21 + t22 * m22 + k21 * k21 * r1 + k22 * k22 * r2
-    p[0, 0] = pa
-    p[0, 1] = 0.5 * (pb + pb2)
-    p[1, 0] = 0.5 * (pb + pb2)
-    p[1, 1] = pd
-    innovation[0] = n1
-    innovation[1] = n2
+kalman_observe_fast = kalman_observe
+"""The compiled rule (:func:`npcs.rules.kalman_observe`, what the control unit runs), with the
+arguments of :func:`kalman_observe_plain`."""
 
 
 class KalmanFilter:

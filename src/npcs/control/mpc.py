@@ -33,11 +33,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from ..model import NOMINAL_THETA, zoh_coefficients
-from ._zoh_numba import _zoh
+from ..rules import axis_rollout
 from .lqr import axis_discrete_lqr
 from .tracking import THETA1_MIN
 
@@ -102,27 +101,9 @@ class MPCResult:
 
 
 def _rollout(x0: FloatArray, u: FloatArray, theta: FloatArray, dt: float) -> FloatArray:
-    """The model's states from ``x0`` under ``u`` (exact ZOH, bias included), shape (len(u) + 1, 2)."""
-    x = np.empty((u.shape[0] + 1, 2))
-    _rollout_fast(np.ascontiguousarray(x0[:2], dtype=float), np.ascontiguousarray(u), theta, dt, x)
-    return x
-
-
-@njit(cache=True, nogil=True)
-def _rollout_fast(
-    x0: FloatArray, u: FloatArray, theta: FloatArray, dt: float, out: FloatArray
-) -> None:  # pragma: no cover - compiled
-    p12, p22, g1, g2 = _zoh(theta[1], dt)
-    x1 = x0[0]
-    x2 = x0[1]
-    out[0, 0] = x1
-    out[0, 1] = x2
-    for j in range(u.shape[0]):
-        w = theta[0] * u[j] + theta[2]
-        x1 = x1 + p12 * x2 + g1 * w
-        x2 = p22 * x2 + g2 * w
-        out[j + 1, 0] = x1
-        out[j + 1, 1] = x2
+    """The model's states from ``x0`` under ``u`` (exact ZOH, bias included), shape (len(u) + 1, 2):
+    the plant's own step (:func:`npcs.rules.axis_rollout`)."""
+    return np.asarray(axis_rollout(x0, u, theta, dt))
 
 
 def braking_sequence(

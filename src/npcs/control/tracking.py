@@ -21,8 +21,8 @@ the model gets wrong, the bias included.
 Anti-windup by conditional integration (:func:`integrator_update_plain`).
 
 Two forms compute the same law: :func:`servo_law_plain` / :func:`integrator_update_plain`,
-readable numpy, and :func:`servo_law_fast` / :func:`integrator_update_fast`, compiled scalar
-code callable from other compiled kernels; tests hold them to 1e-12.
+readable numpy, and :func:`servo_law_fast` / :func:`integrator_update_fast`, the compiled rule
+the control unit runs (``npcs.rules``, ``predictor.pxi``); tests hold them to 1e-12.
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from ..model import NOMINAL_THETA
+from ..rules import servo_input, servo_integrate
 from .lqr import DiscreteLQR, dlqr, sampled_weights
 
 __all__ = [
@@ -239,16 +239,11 @@ def integrator_update_plain(
     return float(z + dz)
 
 
-@njit(cache=True, nogil=True)
-def feedforward_fast(r_vel: float, r_acc: float, theta: FloatArray) -> float:  # pragma: no cover
-    """Compiled form of :func:`feedforward`."""
-    t1 = theta[0]
-    if t1 < THETA1_MIN:
-        t1 = THETA1_MIN
-    return (r_acc - theta[1] * r_vel - theta[2]) / t1
+def feedforward_fast(r_vel: float, r_acc: float, theta: FloatArray) -> float:
+    """:func:`feedforward` as the compiled rule computes it (its servo law with zero gain)."""
+    return float(servo_input(0.0, 0.0, 0.0, 0.0, r_vel, r_acc, theta, _ZERO_GAIN, np.inf))
 
 
-@njit(cache=True, nogil=True)
 def servo_law_fast(
     x: FloatArray,
     z: float,
@@ -258,19 +253,12 @@ def servo_law_fast(
     theta: FloatArray,
     gain: FloatArray,
     limit: float,
-) -> float:  # pragma: no cover - compiled; tested against servo_law_plain
-    """Compiled form of :func:`servo_law_plain`, same arguments and result."""
-    u = feedforward_fast(r_vel, r_acc, theta) - (
-        gain[0] * (x[0] - r_pos) + gain[1] * (x[1] - r_vel) + gain[2] * z
-    )
-    if u > limit:
-        return limit
-    if u < -limit:
-        return -limit
-    return u
+) -> float:
+    """The compiled rule (:func:`npcs.rules.servo_input`, what every engine runs), with the
+    arguments of :func:`servo_law_plain`."""
+    return float(servo_input(float(x[0]), float(x[1]), z, r_pos, r_vel, r_acc, theta, gain, limit))
 
 
-@njit(cache=True, nogil=True)
 def integrator_update_fast(
     z: float,
     x: FloatArray,
@@ -279,9 +267,10 @@ def integrator_update_fast(
     gain: FloatArray,
     limit: float,
     dt: float,
-) -> float:  # pragma: no cover - compiled; tested against integrator_update_plain
-    """Compiled form of :func:`integrator_update_plain`, same arguments and result."""
-    dz = dt * (x[0] - r_pos)
-    if abs(u) >= limit and -gain[2] * dz * u > 0.0:
-        return z
-    return z + dz
+) -> float:
+    """The compiled rule (:func:`npcs.rules.servo_integrate`), with the arguments of
+    :func:`integrator_update_plain`."""
+    return float(servo_integrate(z, float(x[0]), u, r_pos, gain, limit, dt))
+
+
+_ZERO_GAIN = np.zeros(3)

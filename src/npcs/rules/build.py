@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -81,24 +82,53 @@ def mark_built(root: Path = HERE, digest: str | None = None) -> None:
 
 
 def build_inplace(root: Path = HERE) -> None:
-    """Compile the extension into ``root`` (the package directory of an editable install)."""
+    """Compile the extension into ``root`` (the package directory of an editable install).
+
+    The module is built in a scratch directory and moved into place with one rename: a process
+    that has the old module loaded (a sweep's worker) keeps its copy, never a half-written file.
+    Concurrent rebuilds take turns on a lock file; the second finds the work done.
+    """
+    import fcntl
+    import glob
+    import tempfile
+
     from setuptools import setup
 
-    digest = write_hash(root)
-    package_dir = root.parent.parent  # .../src
-    cwd = os.getcwd()
-    try:
-        os.chdir(package_dir)
-        exts = extensions(root)
-        setup(
-            name="npcs-rules",
-            ext_modules=exts,
-            script_args=["build_ext", "--inplace", "-q"],
-            package_dir={"": "."},
-        )
-    finally:
-        os.chdir(cwd)
-    mark_built(root, digest)
+    with open(root / ".build.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        marker = root / HASH_FILE
+        done = marker.read_text(encoding="ascii").strip() if marker.is_file() else None
+        if done == source_hash(root) and glob.glob(str(root / "_rules*.so")):
+            return
+        digest = write_hash(root)
+        package_dir = root.parent.parent  # .../src
+        cwd = os.getcwd()
+        with tempfile.TemporaryDirectory(prefix="npcs-rules-") as scratch:
+            try:
+                os.chdir(package_dir)
+                setup(
+                    name="npcs-rules",
+                    ext_modules=extensions(root),
+                    script_args=[
+                        "build_ext",
+                        "-q",
+                        "--build-lib",
+                        scratch,
+                        "--build-temp",
+                        os.path.join(scratch, "t"),
+                    ],
+                    package_dir={"": "."},
+                )
+            finally:
+                os.chdir(cwd)
+            built = glob.glob(os.path.join(scratch, "npcs", "rules", "_rules*.so"))
+            if len(built) != 1:
+                raise RuntimeError(f"the build left {len(built)} modules, expected one")
+            target = root / os.path.basename(built[0])
+            tmp = root / f".{target.name}.{os.getpid()}.tmp"
+            shutil.copy2(built[0], tmp)
+            os.replace(tmp, target)
+        mark_built(root, digest)
 
 
 def rebuild_in_subprocess(root: Path = HERE) -> None:

@@ -280,47 +280,42 @@ cdef inline double ctrl_sent(ControllerCore c, int ax, i64 j, double fallback) n
     return fallback
 
 
-cdef void kalman_axis(ControllerCore c, int ax, i64 m, double* y, double u_last, double t1, double t2, double t3) noexcept:
-    """Predict axis ``ax`` from kf_tick to ``m`` (the inputs sent for the ticks between, the
-    plant's report for the last), then correct with ``y``; Joseph form (control/kalman.py)."""
-    cdef double p12, p22, g1, g2, w, na, nb, nd, r1, r2, n1, n2, sa, sd, det, ia, ib, idd
-    cdef double k11, k12, k21, k22, m11, m12, m21, m22, t11, t12, t21, t22, pa, pb, pb2, pd
-    cdef double qa = c.kf_accel_std * c.kf_accel_std
-    cdef double x1 = c.kx[ax, 0]
-    cdef double x2 = c.kx[ax, 1]
-    cdef double a = c.kp[ax, 0, 0]
-    cdef double b = c.kp[ax, 0, 1]
-    cdef double d = c.kp[ax, 1, 1]
-    cdef double u
-    cdef i64 j
-    zoh_coefficients(t2, c.dt, &p12, &p22, &g1, &g2)
-    for j in range(c.kf_tick, m):
-        u = u_last if j == m - 1 else ctrl_sent(c, ax, j, u_last)
-        w = t1 * u + t3
-        x1 = x1 + p12 * x2 + g1 * w
-        x2 = p22 * x2 + g2 * w
-        na = a + 2.0 * p12 * b + p12 * p12 * d + qa * g1 * g1
-        nb = p22 * b + p12 * p22 * d + qa * g1 * g2
-        nd = p22 * p22 * d + qa * g2 * g2
-        a = na
-        b = nb
-        d = nd
-    r1 = c.kf_noise1 * c.kf_noise1
-    r2 = c.kf_noise2 * c.kf_noise2
-    n1 = y[0] - x1
-    n2 = y[1] - x2
-    sa = a + r1
-    sd = d + r2
-    det = sa * sd - b * b
-    ia = sd / det
-    ib = -b / det
-    idd = sa / det
-    k11 = a * ia + b * ib
-    k12 = a * ib + b * idd
-    k21 = b * ia + d * ib
-    k22 = b * ib + d * idd
-    c.kx[ax, 0] = x1 + k11 * n1 + k12 * n2
-    c.kx[ax, 1] = x2 + k21 * n1 + k22 * n2
+cdef inline void kf_predict(double* x, double* pc, double u, double t1, double t3, double p12, double p22,
+                            double g1, double g2, double qa) noexcept nogil:
+    """One tick of the filter's model: x (2,) and pc = (P11, P12, P22) under the held input u."""
+    cdef double w = t1 * u + t3
+    cdef double na, nb, nd
+    x[0] = x[0] + p12 * x[1] + g1 * w
+    x[1] = p22 * x[1] + g2 * w
+    # P <- Phi P Phi' + q g g', Phi = [[1, p12], [0, p22]]
+    na = pc[0] + 2.0 * p12 * pc[1] + p12 * p12 * pc[2] + qa * g1 * g1
+    nb = p22 * pc[1] + p12 * p22 * pc[2] + qa * g1 * g2
+    nd = p22 * p22 * pc[2] + qa * g2 * g2
+    pc[0] = na
+    pc[1] = nb
+    pc[2] = nd
+
+
+cdef inline void kf_correct(double* x, double* pc, double y1, double y2, double r1, double r2, double* innovation) noexcept nogil:
+    """Correct x and pc with the measurement (y1, y2) of noise variances (r1, r2); Joseph form."""
+    cdef double a = pc[0]
+    cdef double b = pc[1]
+    cdef double d = pc[2]
+    cdef double n1 = y1 - x[0]
+    cdef double n2 = y2 - x[1]
+    cdef double sa = a + r1
+    cdef double sd = d + r2
+    cdef double det = sa * sd - b * b
+    cdef double ia = sd / det
+    cdef double ib = -b / det
+    cdef double idd = sa / det
+    cdef double k11 = a * ia + b * ib
+    cdef double k12 = a * ib + b * idd
+    cdef double k21 = b * ia + d * ib
+    cdef double k22 = b * ib + d * idd
+    cdef double m11, m12, m21, m22, t11, t12, t21, t22, pb, pb2
+    x[0] = x[0] + k11 * n1 + k12 * n2
+    x[1] = x[1] + k21 * n1 + k22 * n2
     m11 = 1.0 - k11
     m12 = -k12
     m21 = -k21
@@ -329,16 +324,71 @@ cdef void kalman_axis(ControllerCore c, int ax, i64 m, double* y, double u_last,
     t12 = m11 * b + m12 * d
     t21 = m21 * a + m22 * b
     t22 = m21 * b + m22 * d
-    pa = t11 * m11 + t12 * m12 + k11 * k11 * r1 + k12 * k12 * r2
+    pc[0] = t11 * m11 + t12 * m12 + k11 * k11 * r1 + k12 * k12 * r2
     pb = t11 * m21 + t12 * m22 + k11 * k21 * r1 + k12 * k22 * r2
     pb2 = t21 * m11 + t22 * m12 + k21 * k11 * r1 + k22 * k12 * r2
-    pd = t21 * m21 + t22 * m22 + k21 * k21 * r1 + k22 * k22 * r2
-    c.kp[ax, 0, 0] = pa
-    c.kp[ax, 0, 1] = 0.5 * (pb + pb2)
-    c.kp[ax, 1, 0] = 0.5 * (pb + pb2)
-    c.kp[ax, 1, 1] = pd
-    c.kin[ax, 0] = n1
-    c.kin[ax, 1] = n2
+    pc[1] = 0.5 * (pb + pb2)
+    pc[2] = t21 * m21 + t22 * m22 + k21 * k21 * r1 + k22 * k22 * r2
+    innovation[0] = n1
+    innovation[1] = n2
+
+
+cdef void kalman_axis(ControllerCore c, int ax, i64 m, double* y, double u_last, double t1, double t2, double t3) noexcept:
+    """Predict axis ``ax`` from kf_tick to ``m`` (the inputs sent for the ticks between, the
+    plant's report for the last), then correct with ``y`` (control/kalman.py's form)."""
+    cdef double p12, p22, g1, g2, u
+    cdef double x[2]
+    cdef double pc[3]
+    cdef i64 j
+    x[0] = c.kx[ax, 0]
+    x[1] = c.kx[ax, 1]
+    pc[0] = c.kp[ax, 0, 0]
+    pc[1] = c.kp[ax, 0, 1]
+    pc[2] = c.kp[ax, 1, 1]
+    zoh_coefficients(t2, c.dt, &p12, &p22, &g1, &g2)
+    for j in range(c.kf_tick, m):
+        u = u_last if j == m - 1 else ctrl_sent(c, ax, j, u_last)
+        kf_predict(x, pc, u, t1, t3, p12, p22, g1, g2, c.kf_accel_std * c.kf_accel_std)
+    kf_correct(x, pc, y[0], y[1], c.kf_noise1 * c.kf_noise1, c.kf_noise2 * c.kf_noise2, &c.kin[ax, 0])
+    c.kx[ax, 0] = x[0]
+    c.kx[ax, 1] = x[1]
+    c.kp[ax, 0, 0] = pc[0]
+    c.kp[ax, 0, 1] = pc[1]
+    c.kp[ax, 1, 0] = pc[1]
+    c.kp[ax, 1, 1] = pc[2]
+
+
+def kalman_observe(x, p, y, inputs, theta, double dt, double accel_std, noise_std, innovation):
+    """Predict one axis's estimate ``x`` (2,) and covariance ``p`` (2, 2) through the held
+    ``inputs`` (n,), oldest first, then correct with ``y`` (>= 2,); in place, ``innovation``
+    (2,) the correction's ``y - x_predicted``. The compiled rule the control unit runs
+    (noise std floored at 1e-9); control/kalman.py's numpy form is its oracle."""
+    cdef double[::1] xv = x
+    cdef double[:, ::1] pv = p
+    cdef double[::1] yv = np.ascontiguousarray(y, dtype=np.float64)
+    cdef double[::1] uv = np.ascontiguousarray(inputs, dtype=np.float64)
+    cdef double[::1] th = np.ascontiguousarray(theta, dtype=np.float64)
+    cdef double[::1] nv = np.maximum(np.ascontiguousarray(noise_std, dtype=np.float64), 1e-9)
+    cdef double[::1] iv = innovation
+    cdef double p12, p22, g1, g2
+    cdef double pc[3]
+    cdef double xx[2]
+    cdef Py_ssize_t j
+    xx[0] = xv[0]
+    xx[1] = xv[1]
+    pc[0] = pv[0, 0]
+    pc[1] = pv[0, 1]
+    pc[2] = pv[1, 1]
+    zoh_coefficients(th[1], dt, &p12, &p22, &g1, &g2)
+    for j in range(uv.shape[0]):
+        kf_predict(xx, pc, uv[j], th[0], th[2], p12, p22, g1, g2, accel_std * accel_std)
+    kf_correct(xx, pc, yv[0], yv[1], nv[0] * nv[0], nv[1] * nv[1], &iv[0])
+    xv[0] = xx[0]
+    xv[1] = xx[1]
+    pv[0, 0] = pc[0]
+    pv[0, 1] = pc[1]
+    pv[1, 0] = pc[1]
+    pv[1, 1] = pc[2]
 
 
 cdef bint ctrl_filter(ControllerCore c, i64 m, double[:, ::1] samples) noexcept:

@@ -157,6 +157,28 @@ cdef inline void axis_step(double* x1, double* x2, double phi12, double phi22, d
     x2[0] = phi22 * v + g2 * w
 
 
+def axis_rollout(x0, u, theta, double dt):
+    """The axis model's states from ``x0`` under the held inputs ``u`` (n,) with ``theta``
+    (3,), bias included: (n + 1, 2), the plant's own exact step."""
+    cdef double[::1] uv = np.ascontiguousarray(u, dtype=np.float64)
+    cdef double p12, p22, g1, g2
+    cdef double x1 = float(x0[0])
+    cdef double x2 = float(x0[1])
+    cdef double t1 = float(theta[0])
+    cdef double t3 = float(theta[2])
+    out = np.empty((uv.shape[0] + 1, 2))
+    cdef double[:, ::1] ov = out
+    cdef Py_ssize_t j
+    zoh_coefficients(float(theta[1]), dt, &p12, &p22, &g1, &g2)
+    ov[0, 0] = x1
+    ov[0, 1] = x2
+    for j in range(uv.shape[0]):
+        axis_step(&x1, &x2, p12, p22, g1, g2, t1, t3, uv[j])
+        ov[j + 1, 0] = x1
+        ov[j + 1, 1] = x2
+    return out
+
+
 def axis_coefficients(theta, double dt):
     """Per tick (phi12, phi22, g1, g2, theta1, theta3) of the exact step, for rows of theta."""
     cdef double[:, ::1] th = np.ascontiguousarray(theta, dtype=np.float64)

@@ -75,6 +75,24 @@ cdef inline double law_integrate(Law* L, double z, double x1, double u, double r
     return z + dz
 
 
+def servo_input(double x1, double x2, double z, double r_pos, double r_vel, double r_acc,
+                theta, gain, double limit):
+    """The servo law's input for one axis and tick (the compiled rule; ``theta`` (3,), ``gain``
+    (k1, k2, k3)); control/tracking.py's servo_law_plain is its oracle."""
+    cdef Law L
+    cdef double r[3]
+    L.k1, L.k2, L.k3, L.limit, L.servo = float(gain[0]), float(gain[1]), float(gain[2]), limit, True
+    r[0], r[1], r[2] = r_pos, r_vel, r_acc
+    return law_input(&L, x1, x2, z, r, float(theta[0]), float(theta[1]), float(theta[2]))
+
+
+def servo_integrate(double z, double x1, double u, double r_pos, gain, double limit, double dt):
+    """The servo's integral after one tick (the compiled rule, anti-windup included)."""
+    cdef Law L
+    L.k1, L.k2, L.k3, L.limit, L.servo = float(gain[0]), float(gain[1]), float(gain[2]), limit, True
+    return law_integrate(&L, z, x1, u, r_pos, dt)
+
+
 cdef inline void model_step(bint integrator, double* x1, double* x2, double u, double t1, double t2, double t3,
                             double dt, double h, double p12, double p22, double g1, double g2) noexcept nogil:
     """The predictor's model over one tick: RK4 of x' = f(x, u, theta), bias included, or the
