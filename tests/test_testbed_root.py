@@ -349,6 +349,26 @@ def test_short_testbed_run() -> None:
     assert m["testbed"]["emulator_priority"].startswith("SCHED_FIFO" if can_fifo() else "")
 
 
+@needs_cross
+def test_testbed_run_with_the_aead_cipher() -> None:
+    """--cipher aead reaches both nodes: the loop closes with version-3 packets (16-byte tags),
+    none refused."""
+    pytest.importorskip("cryptography")
+    from npcs.network.wire import VERSION_AEAD, control_packet_size
+
+    name = f"{PREFIX}c"
+    cmd = [sys.executable, "-m", "npcs", "testbed", "run", "--name", name, "--duration", "3", "--json",
+           "--cipher", "aead", "--no-offline", "--cross-load", "0", "--probe-rate", "0", "--set", "sim.eval_start_s=1"]  # fmt: skip
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr
+    m = json.loads(p.stdout)
+    assert _leftovers(name) == []
+    assert not m["diverged"] and m["packets_rejected_total"] == 0
+    assert m["control_packets_sent"] > 200
+    size = control_packet_size(1, 16, version=VERSION_AEAD)
+    assert m["control_bytes"] == size * m["control_packets_sent"]
+
+
 def _wait_for_role(name: str, role: str, p: subprocess.Popen, timeout_s: float = 90.0) -> None:
     state = STATE_ROOT / name / "state.json"
     deadline = time.monotonic() + timeout_s

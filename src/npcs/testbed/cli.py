@@ -68,6 +68,13 @@ def register(sub: Any) -> None:
     run.add_argument("--out", type=Path, help="write config, metrics and the per-tick trace here")
     run.add_argument("--quiet", action="store_true", help="no live status line")
     run.add_argument(
+        "--cipher",
+        choices=("hmac", "aead"),
+        default="hmac",
+        help="the nodes' protocol: hmac (version 2, HMAC-SHA256, the default) or aead (version 3, "
+        "ChaCha20-Poly1305, payloads encrypted; needs npcs[aead])",
+    )
+    run.add_argument(
         "--pcap",
         type=Path,
         metavar="FILE",
@@ -302,6 +309,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
         sys.stderr.flush()
 
+    if args.cipher == "aead":
+        import importlib.util
+
+        if importlib.util.find_spec("cryptography") is None:
+            raise UsageError("--cipher aead needs the cryptography package: pip install 'npcs[aead]'")
     with _stop_signals():
         captures, brought_up = _start_captures(args, tb, cfg)
         try:
@@ -313,6 +325,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 probe_rate_hz=args.probe_rate,
                 compare_offline=not args.no_offline,
                 status=show if live else None,
+                cipher=args.cipher,
             )
         finally:
             if live:

@@ -123,9 +123,14 @@ class NodePair:
         Config, stderr files and the nodes' raw records go here.
     key : bytes, optional
         Pre-shared key (a one-run key by default), passed in the environment.
+    cipher : {"hmac", "aead"}
+        The protocol version both nodes run (2: HMAC-SHA256; 3: ChaCha20-Poly1305).
     """
 
-    def __init__(self, testbed: Testbed, cfg: Config, workdir: Path, *, key: bytes | None = None) -> None:
+    def __init__(
+        self, testbed: Testbed, cfg: Config, workdir: Path, *, key: bytes | None = None, cipher: str = "hmac"
+    ) -> None:
+        self.cipher = cipher
         self.tb = testbed
         self.cfg = cfg
         self.workdir = workdir
@@ -140,7 +145,7 @@ class NodePair:
         cmd = [
             "ip", "netns", "exec", self.tb.ns(node),
             sys.executable, "-m", "npcs.realtime", role, *args,
-            "--supervised", "--session", f"{self.session:x}",
+            "--supervised", "--session", f"{self.session:x}", "--cipher", self.cipher,
         ]  # fmt: skip
         err = self.workdir / f"{role}.stderr"
         with open(err, "wb") as ef:

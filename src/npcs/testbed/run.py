@@ -155,6 +155,7 @@ def run_testbed_result(
     compare_offline: bool = True,
     workdir: Path | None = None,
     status: Callable[[dict[str, Any]], None] | None = None,
+    cipher: str = "hmac",
 ) -> RunResult:
     """Like :func:`run_testbed`, but returns the whole :class:`~npcs.sim.offline.RunResult`
     (metrics and the per-tick trace, as ``npcs realtime`` and ``npcs simulate`` give)."""
@@ -172,7 +173,7 @@ def run_testbed_result(
         )
     if workdir is None:
         workdir = own_dir
-    nodes = NodePair(tb, cfg, workdir)
+    nodes = NodePair(tb, cfg, workdir, cipher=cipher)
     cross = CrossTraffic(
         tb, cfg.testbed, duration_s=warmup_s + cfg.sim.duration_s + 0.5, log_dir=workdir / "cross"
     )
@@ -270,6 +271,7 @@ def run_testbed(
     probe_rate_hz: float = 50.0,
     compare_offline: bool = True,
     out: Path | None = None,
+    cipher: str = "hmac",
 ) -> dict[str, Any]:
     """Run the real-time plant and controller over the testbed; return the run's metrics.
 
@@ -296,6 +298,8 @@ def run_testbed(
         ``rss_ratio`` (real time over offline).
     out : Path, optional
         Write config, metrics and trace there, as ``npcs realtime --out`` does.
+    cipher : {"hmac", "aead"}
+        The nodes' protocol version, as ``npcs realtime --cipher``.
 
     Returns
     -------
@@ -328,6 +332,7 @@ def run_testbed(
         warmup_s=warmup_s,
         probe_rate_hz=probe_rate_hz,
         compare_offline=compare_offline,
+        cipher=cipher,
     )
     if out is not None:
         write_run(result, out)
