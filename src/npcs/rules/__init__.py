@@ -63,9 +63,12 @@ def _ensure_built() -> None:
     try:
         _build.rebuild_in_subprocess(here)
     except (RuntimeError, OSError) as err:
-        raise RulesUnavailable(
-            f"npcs: cannot build the compiled rules ({err}); reinstall with pip install -e ."
-        ) from None
+        hint = (
+            "rebuilding edited rules needs Cython: pip install Cython, or reinstall with pip install -e ."
+            if "Cython" in str(err)
+            else "reinstall with pip install -e ."
+        )
+        raise RulesUnavailable(f"npcs: cannot build the compiled rules ({err}); {hint}") from None
 
 
 _ensure_built()
