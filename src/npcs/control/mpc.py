@@ -146,6 +146,31 @@ def braking_sequence(
     return out
 
 
+def _osqp_settings(
+    max_iter: int,
+    eps_abs: float,
+    eps_rel: float,
+    rho: float,
+    polish: bool,
+    warm_start: bool,
+    time_budget_s: float | None,
+) -> dict[str, Any]:
+    return {
+        "verbose": False,
+        "max_iter": int(max_iter),
+        "eps_abs": float(eps_abs),
+        "eps_rel": float(eps_rel),
+        "rho": float(rho),
+        "polishing": bool(polish),
+        "warm_starting": bool(warm_start),
+        "time_limit": float(time_budget_s) if time_budget_s is not None else 1e10,
+        # rho adapted every 50 iterations: OSQP's default interval is timed, so the
+        # iterates (and the plan) would depend on the machine's load
+        "adaptive_rho": True,
+        "adaptive_rho_interval": 50,
+    }
+
+
 class AxisMPC:
     """Constrained MPC of one axis, one OSQP problem set up once and updated per solve.
 
@@ -218,7 +243,6 @@ class AxisMPC:
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         import osqp
-        import scipy.sparse as sp
 
         if horizon < 1:
             raise ValueError(f"mpc: horizon must be >= 1, got {horizon}")
@@ -240,9 +264,31 @@ class AxisMPC:
         self._nd = design.nd[:, 0] * scale
         self._s = design.riccati * scale
         self.n_var = n = 3 * h  # u_0 .. u_{H-1}, then x_1 .. x_H (two each)
-        self._su = su = INPUT_SCALE / self.dt  # u = su * variable
+        self._su = INPUT_SCALE / self.dt  # u = su * variable
 
-        # cost Hessian (1/2 z' P z): fixed
+        p = self._hessian()
+        a = self._constraint_matrix(np.asarray(design_theta, dtype=float))
+        self._l, self._u = self._bounds()
+        self._q = np.zeros(n)
+        settings = _osqp_settings(max_iter, eps_abs, eps_rel, rho, polish, warm_start, time_budget_s)
+        self._solver = osqp.OSQP()
+        self._solver.setup(p, self._q, a, self._l, self._u, **settings)
+        self._warm = bool(warm_start)
+        self._last_x: FloatArray | None = None
+        self._last_y: FloatArray | None = None
+        self._last_tick: int | None = None
+        self._set_theta(np.asarray(design_theta, dtype=float))
+        _rollout(np.zeros(2), np.zeros(1), self._theta, self.dt)  # load the compiled code now, not in a solve
+        # counters
+        self.solves = 0
+        self.failures = 0
+        self.overruns = 0
+
+    def _hessian(self) -> Any:
+        """The cost's Hessian ``P`` of ``1/2 z' P z`` (upper triangle, CSC): fixed."""
+        import scipy.sparse as sp
+
+        h, su = self.horizon, self._su
         rows: list[int] = []
         cols: list[int] = []
         vals: list[float] = []
@@ -264,10 +310,19 @@ class AxisMPC:
             if j < h:
                 for a in range(2):
                     put(j, xi + a, 2.0 * self._nd[a] * su)
-        p = sp.csc_matrix((vals, (rows, cols)), shape=(n, n))
+        return sp.csc_matrix((vals, (rows, cols)), shape=(self.n_var, self.n_var))
 
-        # constraints: dynamics (2H equality rows), u bounds (H), x bounds (2H)
-        rows, cols, tags = [], [], []  # tag: which value an entry holds
+    def _constraint_matrix(self, theta: FloatArray) -> Any:
+        """The constraints' matrix: dynamics (2H equality rows), u bounds (H), x bounds (2H).
+
+        Its sparsity is fixed; each entry's tag says which model coefficient it holds, so a
+        new theta updates the values in place (:meth:`_a_values`)."""
+        import scipy.sparse as sp
+
+        h, n = self.horizon, self.n_var
+        rows: list[int] = []
+        cols: list[int] = []
+        tags: list[int] = []
 
         def ent(i: int, j: int, tag: int) -> None:
             rows.append(i)
@@ -298,47 +353,23 @@ class AxisMPC:
         self._a_tags = np.asarray(tags)[order.data.astype(np.int64) - 1]
         self._a_shape = (5 * h, n)
         self._theta = np.array([np.nan, np.nan, np.nan])
-        ax = self._a_values(np.asarray(design_theta, dtype=float))
-        a = sp.csc_matrix((ax, order.indices, order.indptr), shape=self._a_shape)
+        return sp.csc_matrix((self._a_values(theta), order.indices, order.indptr), shape=self._a_shape)
 
-        self._l = np.zeros(5 * h)
-        self._u = np.zeros(5 * h)
-        self._l[2 * h : 3 * h] = -self.accel_limit / su
-        self._u[2 * h : 3 * h] = self.accel_limit / su
-        self._l[3 * h :: 2] = self.position_limits[0]
-        self._u[3 * h :: 2] = self.position_limits[1]
-        self._l[3 * h + 1 :: 2] = -self.velocity_limit
-        self._u[3 * h + 1 :: 2] = self.velocity_limit
+    def _bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Lower and upper bounds of the constraints' rows (the dynamics rows set per solve)."""
+        h, su = self.horizon, self._su
+        lo = np.zeros(5 * h)
+        hi = np.zeros(5 * h)
+        lo[2 * h : 3 * h] = -self.accel_limit / su
+        hi[2 * h : 3 * h] = self.accel_limit / su
+        lo[3 * h :: 2] = self.position_limits[0]
+        hi[3 * h :: 2] = self.position_limits[1]
+        lo[3 * h + 1 :: 2] = -self.velocity_limit
+        hi[3 * h + 1 :: 2] = self.velocity_limit
         big = 1e20
-        np.clip(self._l, -big, big, out=self._l)
-        np.clip(self._u, -big, big, out=self._u)
-        self._q = np.zeros(n)
-        settings = {
-            "verbose": False,
-            "max_iter": int(max_iter),
-            "eps_abs": float(eps_abs),
-            "eps_rel": float(eps_rel),
-            "rho": float(rho),
-            "polishing": bool(polish),
-            "warm_starting": bool(warm_start),
-            "time_limit": float(time_budget_s) if time_budget_s is not None else 1e10,
-            # rho adapted every 50 iterations: OSQP's default interval is timed, so the
-            # iterates (and the plan) would depend on the machine's load
-            "adaptive_rho": True,
-            "adaptive_rho_interval": 50,
-        }
-        self._solver = osqp.OSQP()
-        self._solver.setup(p, self._q, a, self._l, self._u, **settings)
-        self._warm = bool(warm_start)
-        self._last_x: FloatArray | None = None
-        self._last_y: FloatArray | None = None
-        self._last_tick: int | None = None
-        self._set_theta(np.asarray(design_theta, dtype=float))
-        _rollout(np.zeros(2), np.zeros(1), self._theta, self.dt)  # load the compiled code now, not in a solve
-        # counters
-        self.solves = 0
-        self.failures = 0
-        self.overruns = 0
+        np.clip(lo, -big, big, out=lo)
+        np.clip(hi, -big, big, out=hi)
+        return lo, hi
 
     def _xi(self, j: int) -> int:
         """Index of x_j (j = 1 .. H) in the variable vector."""
@@ -401,31 +432,18 @@ class AxisMPC:
         if not (np.isfinite(x0_).all() and np.isfinite(r).all() and np.isfinite(th).all()):
             return self._fail("error", x0_, fixed, th, t0, 0)
 
-        # linear cost (q of 1/2 z'Pz + q'z)
-        q = self._q
-        qd, nd, rd = self._qd, self._nd, self._rd
-        q[:h] = -2.0 * rd * v
-        q[1:h] -= 2.0 * (r[1:h] @ nd)
-        q[0] += 2.0 * float(nd @ (x0_ - r[0]))
-        q[:h] *= self._su
-        xs = q[h:].reshape(h, 2)
-        xs[:] = -2.0 * (r[1 : h + 1] @ qd)  # Qd symmetric
-        xs[:-1] -= 2.0 * np.outer(v[1:h], nd)
-        xs[-1] = -2.0 * (self._s @ r[h])
-        # dynamics right-hand sides: bias every tick, Phi x0 in the first
         self._set_theta(th)
-        phi12, phi22, g1, g2 = (float(c) for c in zoh_coefficients(float(th[1]), self.dt))
-        lo, hi = self._l, self._u
-        lo[0 : 2 * h : 2] = g1 * th[2]
-        lo[1 : 2 * h : 2] = g2 * th[2]
-        lo[0] += x0_[0] + phi12 * x0_[1]
-        lo[1] += phi22 * x0_[1]
-        hi[: 2 * h] = lo[: 2 * h]
-        lo[2 * h : 3 * h] = -self.accel_limit / self._su
-        hi[2 * h : 3 * h] = self.accel_limit / self._su
-        lo[2 * h : 2 * h + nf] = fixed / self._su
-        hi[2 * h : 2 * h + nf] = fixed / self._su
+        q = self._linear_cost(x0_, r, v)
+        lo, hi = self._row_bounds(x0_, th, fixed)
         self._solver.update(q=q, l=lo, u=hi)
+        return self._run(x0_, fixed, th, t0, tick)
+
+    def _run(
+        self, x0_: FloatArray, fixed: FloatArray, th: FloatArray, t0: float, tick: int | None
+    ) -> MPCResult:
+        """Solve the updated problem (warm-started), refine once if the answer breaks a
+        limit, and judge it: a plan, the braking sequence of a late solve, or a failure."""
+        h, nf = self.horizon, fixed.shape[0]
         if self._warm and self._last_x is not None:
             shift = 1 if tick is None or self._last_tick is None else tick - self._last_tick
             self._solver.warm_start(
@@ -471,6 +489,39 @@ class AxisMPC:
             self.overruns += 1
             return self._braking("overrun", x0_, fixed, th, elapsed, iters)
         return MPCResult(u, x, status, elapsed, iters)
+
+    def _linear_cost(self, x0: FloatArray, r: FloatArray, v: FloatArray) -> FloatArray:
+        """``q`` of ``1/2 z'Pz + q'z`` for the state ``x0``, reference ``r`` and input
+        reference ``v`` (in place in the solver's vector)."""
+        h = self.horizon
+        q = self._q
+        qd, nd, rd = self._qd, self._nd, self._rd
+        q[:h] = -2.0 * rd * v
+        q[1:h] -= 2.0 * (r[1:h] @ nd)
+        q[0] += 2.0 * float(nd @ (x0 - r[0]))
+        q[:h] *= self._su
+        xs = q[h:].reshape(h, 2)
+        xs[:] = -2.0 * (r[1 : h + 1] @ qd)  # Qd symmetric
+        xs[:-1] -= 2.0 * np.outer(v[1:h], nd)
+        xs[-1] = -2.0 * (self._s @ r[h])
+        return q
+
+    def _row_bounds(self, x0: FloatArray, th: FloatArray, fixed: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The rows' bounds for this solve: the dynamics' right-hand sides (the bias every
+        tick, ``Phi x0`` in the first) and the inputs already sent held fixed."""
+        h, nf = self.horizon, fixed.shape[0]
+        phi12, phi22, g1, g2 = (float(c) for c in zoh_coefficients(float(th[1]), self.dt))
+        lo, hi = self._l, self._u
+        lo[0 : 2 * h : 2] = g1 * th[2]
+        lo[1 : 2 * h : 2] = g2 * th[2]
+        lo[0] += x0[0] + phi12 * x0[1]
+        lo[1] += phi22 * x0[1]
+        hi[: 2 * h] = lo[: 2 * h]
+        lo[2 * h : 3 * h] = -self.accel_limit / self._su
+        hi[2 * h : 3 * h] = self.accel_limit / self._su
+        lo[2 * h : 2 * h + nf] = fixed / self._su
+        hi[2 * h : 2 * h + nf] = fixed / self._su
+        return lo, hi
 
     def _within_limits(self, x: FloatArray) -> bool:
         tol = self.constraint_tol
