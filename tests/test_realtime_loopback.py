@@ -288,3 +288,41 @@ def test_a_flood_of_bad_tags_at_both_nodes_is_counted_and_the_loop_stays_closed(
     assert m["watchdog_trips"] == 0, m["brake_episodes"]
     assert m["clamped_ticks"] == 0
     assert m["rss"] <= RSS_FACTOR * simulate(cfg).metrics["rss"]
+
+
+@pytest.mark.parametrize(
+    "controller",
+    [
+        ("controller.tracking=servo", "controller.state_filter=kalman"),
+        ("controller.kind=mpc", "controller.state_filter=kalman"),
+    ],
+    ids=["servo+kalman", "mpc+kalman"],
+)
+def test_the_controllers_beyond_the_paper_close_the_loop_in_real_time(controller):
+    """The servo law with the Kalman filter, and the MPC, run in the controller node: the loop
+    closes, nothing is refused, the controller's time and the MPC's counters are reported, and
+    the servo's error to the reference stays within the real-time bound of the offline run's
+    (the MPC's depends on its solve time against the tick, which a loaded machine stretches)."""
+    overrides = ["sim.duration_s=4", "sim.eval_start_s=2", *controller]
+    env = {k: v for k, v in os.environ.items() if k != "NPCS_KEY"}
+    r = subprocess.run(
+        [sys.executable, "-m", "npcs.realtime", "realtime", "--json"]
+        + [a for o in overrides for a in ("--set", o)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    om = simulate(load_config(None, overrides)).metrics
+    assert m["controller_exit"] == 0 and m["plant_exit"] == 0
+    assert m["packets_rejected_total"] == 0 and not m["diverged"]
+    assert m["control_packets_sent"] > 0.5 * m["state_packets_sent"]
+    assert 0.0 < m["controller_compute_p50_s"] <= m["controller_compute_p99_s"]
+    assert m["mpc_infeasible"] == 0 and m["mpc_overruns"] >= 0
+    if "controller.kind=mpc" not in controller:
+        assert m["reference_rms_error_m"] <= RSS_FACTOR * om["reference_rms_error_m"], (
+            m["reference_rms_error_m"],
+            om["reference_rms_error_m"],
+        )
