@@ -24,12 +24,10 @@ that schedule as the arm's equivalent one-axis parameters.
 
 from __future__ import annotations
 
-import math
 from functools import lru_cache
 
 import mujoco
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from ..config import Config, ConfigError, URConfig
@@ -37,16 +35,37 @@ from ..model import theta_schedule
 from ..reference import Reference, make_reference
 from ..seeding import stream
 from .base import Plant
+from .kernels import (
+    BRAKING,
+    COUNT_NAMES,
+    N_COUNTS,
+    P_LOWER,
+    P_QDMAX,
+    P_QLOWER,
+    P_QUPPER,
+    P_REACH,
+    P_ROT,
+    P_SHOULDER,
+    P_SIZE,
+    P_UPPER,
+    SINGULAR_DAMPING,
+    SINGULAR_EPS,
+    ST_APPLIED,
+    ST_JAC,
+    ST_SIZE,
+    ST_VCMD,
+    ST_X,
+    arm_reason,
+    arm_refresh,
+    arm_step,
+    mj_functions,
+)
 from .ur5_model import (
-    REFUSE_JOINT,
-    REFUSE_SPEED,
-    REFUSE_WORKSPACE,
     TOOL_DOWN,
     VELOCITY_WINDUP_MPS,
     URLimits,
     rotation_error,
     solve_ik,
-    solve_linear,
     ur_mjcf,
     ur_model,
 )
@@ -126,6 +145,10 @@ class URArm(Plant):
     base frame (shape (3, 2)); ``step(k, u)`` holds the commanded TCP acceleration ``u``
     (shape (3,), [m/s^2]) over tick ``k``.
 
+    A tick (the command's check, the brake, the servo over its MuJoCo steps) is one compiled
+    call, :func:`arm_step`, that calls MuJoCo's C functions itself (:mod:`npcs.plants.mjc`)
+    on this arm's ``MjData`` and keeps the arm's state in one array.
+
     Parameters
     ----------
     shared : URShared
@@ -136,6 +159,8 @@ class URArm(Plant):
     def __init__(self, shared: URShared) -> None:
         self.shared = shared
         self.model = shared.model
+        if self.model.nv != 6:
+            raise ValueError(f"URArm: the model has {self.model.nv} degrees of freedom, not 6")
         self.data = mujoco.MjData(self.model)
         self.time_step = shared.time_step
         self.substeps = shared.ur.substeps
@@ -148,100 +173,110 @@ class URArm(Plant):
         self.rotation_hold = shared.rotation
         self._site = self.model.site("tcp").id
         self._body = int(self.model.site_bodyid[self._site])
-        self.data.qpos[:] = shared.q0
-        self.data.qvel[:] = 0.0
-        # scratch
-        self._jacp = np.zeros((3, 6))
-        self._jacr = np.zeros((3, 6))
-        self._jdot = np.zeros((6, 6))
-        self._qdd = np.zeros(6)
-        self._jac = np.zeros((6, 6))
-        self._tau = np.zeros(6)
-        self.v_cmd = np.zeros(3)
-        self._refresh()
-        self.braking = False
+        d = self.data
+        d.qpos[:] = shared.q0
+        d.qvel[:] = 0.0
+        # the state the compiled tick keeps, and views of it
+        self._st = np.zeros(ST_SIZE)
+        self._jac = self._st[ST_JAC : ST_JAC + 36].reshape(6, 6)
+        """The TCP Jacobian of the current state, translation rows first."""
+        self._x = self._st[ST_X : ST_X + 6].reshape(3, 2)
+        """TCP position and velocity of the current state, per axis."""
+        self.v_cmd = self._st[ST_VCMD : ST_VCMD + 3]
+        """The commanded TCP velocity the servo tracks [m/s]."""
+        self._applied = self._st[ST_APPLIED : ST_APPLIED + 3]
         self.applied = np.zeros(3)
         """The input applied over the last tick: the command, or the brake's acceleration."""
+        self._counts = np.zeros(N_COUNTS, dtype=np.int64)
+        self.braking = False
+        """True while the arm brakes on a refused command."""
+        self._ip = np.array(
+            [
+                *mj_functions().tolist(),
+                self.model._address,
+                d._address,
+                self.substeps,
+                self._site,
+                self._body,
+            ],
+            dtype=np.int64,
+        )
+        self._par = _parameters(self)
+        self._views = (d.qpos, d.qvel, d.qfrc_bias, d.ctrl, d.site_xpos[self._site], d.site_xmat[self._site])
+        arm_refresh(self._ip, self._views[4], d.qvel, self._st)
         self._next_tick = 0
-        # counters
-        self.refused_ticks = 0
-        self.refused_workspace = 0
-        self.refused_joint = 0
-        self.refused_speed = 0
-        self.brake_trips = 0
-        self.torque_limited_steps = 0
-        self.singular_ticks = 0
-        self.windup_ticks = 0
-        self._lam2 = 0.0
 
     # ------------------------------------------------------------------ interface
 
     @property
     def state(self) -> FloatArray:
-        return np.stack([self.tcp_position, self.tcp_velocity], axis=1)
+        return self._x.copy()
 
     def measure(self, k: int) -> FloatArray:
-        return self.state + self.shared.noise[k]
+        return self._x + self.shared.noise[k]
 
     def theta_at(self, k: int) -> FloatArray:
-        return np.repeat(self.shared.theta[k][None, :], 3, axis=0)
+        out = np.empty((3, 3))
+        out[:] = self.shared.theta[k]
+        return out
 
     def refuses(self, u: FloatArray) -> bool:
         """True when ``u`` over the next tick would be refused (no side effects)."""
-        return self._reason(self._demand(self._next_tick, np.asarray(u, dtype=float))) != 0
+        a = np.array(u, dtype=float).reshape(3)  # a copy: overwritten with the demand
+        qpos, qvel = self._views[:2]
+        return bool(arm_reason(a, self.shared.theta[self._next_tick], qpos, qvel, self._st, self._par))
 
     def step(self, k: int, u: FloatArray) -> None:
-        uu = np.asarray(u, dtype=float).reshape(3)
-        a = self._demand(k, uu)
-        reason = self._reason(a) if np.all(np.isfinite(a)) else REFUSE_SPEED
-        if reason:
-            self.refused_ticks += 1
-            self.refused_workspace += bool(reason & REFUSE_WORKSPACE)
-            self.refused_joint += bool(reason & REFUSE_JOINT)
-            self.refused_speed += bool(reason & REFUSE_SPEED)
-            if not self.braking:
-                self.brake_trips += 1
-                self.v_cmd[:] = self.tcp_velocity
-            self.braking = True
-            a = self.limits.brake(self.v_cmd)
-            self.applied = a.copy()
-        else:
-            self.braking = False
-            self.applied = uu.copy()
-        # keep the commanded velocity near the actual one (torque limits, friction)
-        v = self.tcp_velocity
-        gap = self.v_cmd - v
-        g = float(np.linalg.norm(gap))
-        if g > VELOCITY_WINDUP_MPS:
-            self.windup_ticks += 1
-            self.v_cmd[:] = v + gap * (VELOCITY_WINDUP_MPS / g)
-        # damping of the inverse near a singularity, fixed for the tick
-        smin = float(np.linalg.svd(self._jac, compute_uv=False)[-1])
-        self._lam2 = 0.0
-        if smin < SINGULAR_EPS:
-            self.singular_ticks += 1
-            self._lam2 = (SINGULAR_DAMPING * (1.0 - (smin / SINGULAR_EPS) ** 2)) ** 2
-        for _ in range(self.substeps):
-            self._servo(a)
+        uu = np.ascontiguousarray(u, dtype=float).reshape(3)
+        qpos, qvel, bias, ctrl, xpos, xmat = self._views
+        arm_step(
+            self._ip, self._par, uu, self.shared.theta[k], qpos, qvel, bias, ctrl, xpos, xmat, self._st,
+            self._counts, self.shared.torque_limit,
+        )  # fmt: skip
+        self.applied = self._applied.copy()
+        self.braking = bool(self._counts[BRAKING])
         self._next_tick = k + 1
 
     def counters(self) -> dict[str, int]:
         """Plant-side event counts of the run so far."""
-        return {
-            "refused_ticks": self.refused_ticks,
-            "refused_workspace": self.refused_workspace,
-            "refused_joint": self.refused_joint,
-            "refused_speed": self.refused_speed,
-            "plant_brake_trips": self.brake_trips,
-            "torque_limited_steps": self.torque_limited_steps,
-            "singular_ticks": self.singular_ticks,
-            "windup_ticks": self.windup_ticks,
-        }
+        return {name: int(n) for name, n in zip(COUNT_NAMES, self._counts[:BRAKING], strict=True)}
 
     def close(self) -> None:
         """Nothing to release for the simulated arm."""
 
     # ------------------------------------------------------------------ readings
+
+    @property
+    def refused_ticks(self) -> int:
+        return int(self._counts[0])
+
+    @property
+    def refused_workspace(self) -> int:
+        return int(self._counts[1])
+
+    @property
+    def refused_joint(self) -> int:
+        return int(self._counts[2])
+
+    @property
+    def refused_speed(self) -> int:
+        return int(self._counts[3])
+
+    @property
+    def brake_trips(self) -> int:
+        return int(self._counts[4])
+
+    @property
+    def torque_limited_steps(self) -> int:
+        return int(self._counts[5])
+
+    @property
+    def singular_ticks(self) -> int:
+        return int(self._counts[6])
+
+    @property
+    def windup_ticks(self) -> int:
+        return int(self._counts[7])
 
     @property
     def q(self) -> FloatArray:
@@ -255,11 +290,11 @@ class URArm(Plant):
 
     @property
     def tcp_position(self) -> FloatArray:
-        return self._p.copy()
+        return self._x[:, 0].copy()
 
     @property
     def tcp_velocity(self) -> FloatArray:
-        return self._jacp @ self.data.qvel
+        return self._x[:, 1].copy()
 
     @property
     def tcp_rotation(self) -> FloatArray:
@@ -269,117 +304,28 @@ class URArm(Plant):
         """Angle between the TCP orientation and the held one [rad]."""
         return float(np.linalg.norm(rotation_error(self.rotation_hold, self.tcp_rotation)))
 
-    # ------------------------------------------------------------------ internals
 
-    def _demand(self, k: int, u: FloatArray) -> FloatArray:
-        """The TCP acceleration the servo realises for command ``u`` at tick ``k``."""
-        th = self.shared.theta[k]
-        return th[0] * u + th[1] * self.tcp_velocity + th[2]
-
-    def _reason(self, a: FloatArray) -> int:
-        d = self.data
-        return self.limits.check(self._p, self.tcp_velocity, a, d.qpos, d.qvel, self._jac)
-
-    def _refresh(self) -> None:
-        """Position- and velocity-dependent quantities of the current state (``mj_step1``)."""
-        m, d = self.model, self.data
-        mujoco.mj_step1(m, d)
-        mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self._site)
-        self._jac[:3] = self._jacp
-        self._jac[3:] = self._jacr
-        self._p = d.site_xpos[self._site].copy()
-
-    def _servo(self, a: FloatArray) -> None:
-        """One MuJoCo step of the on-site servo with commanded TCP acceleration ``a``."""
-        m, d = self.model, self.data
-        mujoco.mj_jacDot(m, d, self._jdot[:3], self._jdot[3:], self._p, self._body)
-        qdd = self._qdd
-        rot = d.site_xmat[self._site].reshape(3, 3)
-        _servo_qdd(
-            self._jac, self._jdot, d.qvel, rot, self.rotation_hold, a, self.v_cmd,
-            self.kv, self.kp_rot, self.kd_rot, self._lam2, qdd,
-        )  # fmt: skip
-        tau = self._tau
-        mujoco.mj_mulM(m, d, tau, qdd)
-        tau += d.qfrc_bias
-        lim = self.shared.torque_limit
-        if np.any(np.abs(tau) > lim):
-            self.torque_limited_steps += 1
-            np.clip(tau, -lim, lim, out=tau)
-        d.ctrl[:] = tau
-        mujoco.mj_step2(m, d)
-        self.v_cmd += a * self.h
-        self._refresh()
-
-
-SINGULAR_EPS = 0.02
-"""Below this smallest singular value of the Jacobian [m or 1] the servo damps its inverse."""
-SINGULAR_DAMPING = 0.01
-"""Largest damping of the inverse (reached at the singularity)."""
-
-
-@njit(cache=True, nogil=True)
-def _servo_qdd(
-    jac: FloatArray,
-    jdot: FloatArray,
-    qvel: FloatArray,
-    rot: FloatArray,
-    rot_hold: FloatArray,
-    a: FloatArray,
-    v_cmd: FloatArray,
-    kv: float,
-    kp: float,
-    kd: float,
-    lam2: float,
-    out: FloatArray,
-) -> None:  # pragma: no cover - compiled; its result is tested through the arm's motion
-    """Joint accelerations of the servo, written to ``out`` [rad/s^2].
-
-    ``xdd = [a + kv (v_cmd - v); kp e_rot - kd w]`` with ``e_rot`` the rotation vector from
-    ``rot`` to ``rot_hold``, and ``out = J^-1 (xdd - Jdot qdot)``; with ``lam2 > 0`` the damped
-    least-squares ``(J^T J + lam2 I)^-1 J^T (...)`` instead.
-    """
-    nu = np.zeros(6)
-    bias = np.zeros(6)
-    for i in range(6):
-        for j in range(6):
-            nu[i] += jac[i, j] * qvel[j]
-            bias[i] += jdot[i, j] * qvel[j]
-    e = np.zeros((3, 3))  # rot_hold rot^T
-    for i in range(3):
-        for j in range(3):
-            for m in range(3):
-                e[i, j] += rot_hold[i, m] * rot[j, m]
-    vx = 0.5 * (e[2, 1] - e[1, 2])
-    vy = 0.5 * (e[0, 2] - e[2, 0])
-    vz = 0.5 * (e[1, 0] - e[0, 1])
-    sn = math.sqrt(vx * vx + vy * vy + vz * vz)
-    cs = 0.5 * (e[0, 0] + e[1, 1] + e[2, 2] - 1.0)
-    f = math.atan2(sn, cs) / sn if sn > 1e-12 else 1.0
-    b = np.empty(6)
-    for i in range(3):
-        b[i] = a[i] + kv * (v_cmd[i] - nu[i]) - bias[i]
-    b[3] = kp * f * vx - kd * nu[3] - bias[3]
-    b[4] = kp * f * vy - kd * nu[4] - bias[4]
-    b[5] = kp * f * vz - kd * nu[5] - bias[5]
-    mat = np.empty((6, 6))
-    rhs = np.empty(6)
-    if lam2 > 0.0:  # (J^T J + lam2 I) x = J^T b
-        for i in range(6):
-            rhs[i] = 0.0
-            for m in range(6):
-                rhs[i] += jac[m, i] * b[m]
-            for j in range(6):
-                acc = lam2 if i == j else 0.0
-                for m in range(6):
-                    acc += jac[m, i] * jac[m, j]
-                mat[i, j] = acc
-    else:
-        for i in range(6):
-            rhs[i] = b[i]
-            for j in range(6):
-                mat[i, j] = jac[i, j]
-    solve_linear(mat, rhs, out)
+def _parameters(arm: URArm) -> FloatArray:
+    """The arm's constants as the compiled tick reads them."""
+    lim = arm.limits
+    ws = lim.workspace
+    par = np.empty(P_SIZE)
+    par[:P_REACH] = [
+        arm.kv,
+        arm.kp_rot,
+        arm.kd_rot,
+        arm.h,
+        VELOCITY_WINDUP_MPS,
+        SINGULAR_EPS,
+        SINGULAR_DAMPING,
+    ]
+    par[P_REACH:P_LOWER] = [ws.reach, lim.v_max, lim.decel, lim.dt]
+    for at, values in (
+        (P_LOWER, ws.lower), (P_UPPER, ws.upper), (P_SHOULDER, ws.shoulder), (P_QLOWER, lim.q_lower),
+        (P_QUPPER, lim.q_upper), (P_QDMAX, lim.qd_max), (P_ROT, arm.rotation_hold.ravel()),
+    ):  # fmt: skip
+        par[at : at + len(values)] = values
+    return par
 
 
 # --------------------------------------------------------------------------- factory

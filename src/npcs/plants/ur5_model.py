@@ -25,10 +25,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from ..ur_models import UR_MODEL_NAMES, ur_model_data
+from .kernels import REFUSE_JOINT, REFUSE_SPEED, REFUSE_WORKSPACE, check_kernel, solve_linear
 
 if TYPE_CHECKING:
     from ..config import Config, URConfig
@@ -638,12 +638,6 @@ class Workspace:
 
 VELOCITY_WINDUP_MPS = 0.05
 """The servos keep their commanded TCP velocity within this distance of the actual one [m/s]."""
-REFUSE_WORKSPACE = 1
-"""Refusal reason bit: the stopping point would leave the workspace."""
-REFUSE_JOINT = 2
-"""Refusal reason bit: the stopping configuration would leave a joint range."""
-REFUSE_SPEED = 4
-"""Refusal reason bit: a TCP or joint speed limit would be exceeded (or the command is not finite)."""
 
 
 class URLimits:
@@ -705,7 +699,7 @@ class URLimits:
         """
         ws = self.workspace
         return int(
-            _check_kernel(
+            check_kernel(
                 p, v, a, q, qd, jac, ws.lower, ws.upper, ws.shoulder, ws.reach,
                 self.q_lower, self.q_upper, self.qd_max, self.v_max, self.decel, self.dt,
             )
@@ -718,121 +712,6 @@ class URLimits:
         if speed == 0.0:
             return np.zeros(3)
         return -v * (min(self.decel, speed / self.dt) / speed)
-
-
-@njit(cache=True, nogil=True)
-def _violation(
-    p: FloatArray, lower: FloatArray, upper: FloatArray, shoulder: FloatArray, reach: float
-) -> float:
-    g = 0.0
-    r2 = 0.0
-    for i in range(3):
-        g = max(g, lower[i] - p[i], p[i] - upper[i])
-        r2 += (p[i] - shoulder[i]) ** 2
-    return max(g, math.sqrt(r2) - reach)
-
-
-@njit(cache=True, nogil=True)
-def _check_kernel(
-    p: FloatArray,
-    v: FloatArray,
-    a: FloatArray,
-    q: FloatArray,
-    qd: FloatArray,
-    jac: FloatArray,
-    lower: FloatArray,
-    upper: FloatArray,
-    shoulder: FloatArray,
-    reach: float,
-    q_lower: FloatArray,
-    q_upper: FloatArray,
-    qd_max: FloatArray,
-    v_max: float,
-    decel: float,
-    dt: float,
-) -> int:  # pragma: no cover - compiled; tested through URLimits.check
-    reason = 0
-    v1 = np.empty(3)
-    p1 = np.empty(3)
-    stop = np.empty(3)
-    speed0 = 0.0
-    speed1 = 0.0
-    for i in range(3):
-        v1[i] = v[i] + a[i] * dt
-        p1[i] = p[i] + (v[i] + 0.5 * a[i] * dt) * dt
-        speed0 += v[i] * v[i]
-        speed1 += v1[i] * v1[i]
-    speed0 = math.sqrt(speed0)
-    speed1 = math.sqrt(speed1)
-    run = speed1 / (2.0 * decel) + dt
-    for i in range(3):
-        stop[i] = p1[i] + v1[i] * run
-    g_stop = _violation(stop, lower, upper, shoulder, reach)
-    g_now = _violation(p, lower, upper, shoulder, reach)
-    if g_stop > 0.0 and g_stop > max(g_now, 0.0) + 1e-12:
-        reason |= REFUSE_WORKSPACE
-    if speed1 > v_max and speed1 > speed0:
-        reason |= REFUSE_SPEED
-    # joint speeds after the tick and joint motion of the braking path, through J^-1
-    mat = np.empty((6, 6))
-    rhs = np.zeros(6)
-    qd1 = np.empty(6)
-    dq_stop = np.empty(6)
-    for i in range(6):
-        for j in range(6):
-            mat[i, j] = jac[i, j]
-    for i in range(3):
-        rhs[i] = v1[i]
-    solve_linear(mat, rhs, qd1)
-    for i in range(6):
-        rhs[i] = stop[i] - p1[i] if i < 3 else 0.0
-        for j in range(6):
-            mat[i, j] = jac[i, j]
-    solve_linear(mat, rhs, dq_stop)
-    for j in range(6):
-        q_stop = q[j] + 0.5 * (qd[j] + qd1[j]) * dt + dq_stop[j]
-        e_stop = max(q_lower[j] - q_stop, q_stop - q_upper[j], 0.0)
-        e_now = max(q_lower[j] - q[j], q[j] - q_upper[j], 0.0)
-        if e_stop > 0.0 and e_stop > e_now + 1e-12:
-            reason |= REFUSE_JOINT
-        if abs(qd1[j]) > qd_max[j] and abs(qd1[j]) > abs(qd[j]):
-            reason |= REFUSE_SPEED
-    return reason
-
-
-@njit(cache=True, nogil=True)
-def solve_linear(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:  # pragma: no cover
-    """Solve ``mat x = rhs`` into ``out`` by Gaussian elimination with partial pivoting.
-
-    For the small (6 x 6) systems of the servo and the limit check, compiled without LAPACK
-    (which is slow to compile); ``mat`` and ``rhs`` are overwritten.
-    """
-    n = mat.shape[0]
-    for c in range(n):
-        piv = c
-        big = abs(mat[c, c])
-        for r in range(c + 1, n):
-            if abs(mat[r, c]) > big:
-                big = abs(mat[r, c])
-                piv = r
-        if piv != c:
-            for j in range(n):
-                tmp = mat[c, j]
-                mat[c, j] = mat[piv, j]
-                mat[piv, j] = tmp
-            tmp = rhs[c]
-            rhs[c] = rhs[piv]
-            rhs[piv] = tmp
-        for r in range(c + 1, n):
-            f = mat[r, c] / mat[c, c]
-            for j in range(c, n):
-                mat[r, j] -= f * mat[c, j]
-            rhs[r] -= f * rhs[c]
-    for r in range(n - 1, -1, -1):
-        acc = rhs[r]
-        for j in range(r + 1, n):
-            acc -= mat[r, j] * out[j]
-        out[r] = acc / mat[r, r]
 
 
 def arm_joint_path(positions: FloatArray, cfg: Config | None = None) -> FloatArray:
