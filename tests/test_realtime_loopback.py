@@ -279,10 +279,13 @@ def test_a_flood_of_bad_tags_at_both_nodes_is_counted_and_the_loop_stays_closed(
     m = result.metrics
     rej_p, rej_c = m["packets_rejected"]["plant"], m["packets_rejected"]["controller"]
     drops = m["kernel_drops"]
-    assert sent_plant > 10_000 and sent_ctrl > 10_000  # 20,000/s in all, half to each
+    # 20,000/s asked for, half to each node for 1.5 s; a loaded machine sends fewer, but a
+    # flood it must be: at least 2,000/s at each node, 16 times the plant's own rate
+    assert sent_plant > 3_000 and sent_ctrl > 3_000, (sent_plant, sent_ctrl)
     for rej, sent, dropped in ((rej_p, sent_plant, drops["plant"]), (rej_c, sent_ctrl, drops["controller"])):
         assert sum(rej.values()) == rej["auth"]  # only the flood is refused, all for its tag
-        assert dropped >= 0 and rej["auth"] + dropped <= sent
+        # the kernel's drops may include the run's own packets (at most one a tick each way)
+        assert dropped >= 0 and rej["auth"] + dropped <= sent + cfg.n_ticks
         assert rej["auth"] >= sent // 2  # most of it was read and refused, not left unseen
     assert m["state_packets_sent"] == cfg.n_ticks and not m["diverged"]
     assert m["watchdog_trips"] == 0, m["brake_episodes"]

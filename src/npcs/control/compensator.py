@@ -22,7 +22,19 @@ from ..config import Config
 from ..network.wire import ControlPacket
 from ..rules import CompensatorCore
 
-__all__ = ["DelayCompensator"]
+__all__ = ["COMPENSATOR_COUNTERS", "DelayCompensator"]
+
+COMPENSATOR_COUNTERS = {
+    "stale_packets": "stale",
+    "hold_ticks": "hold_ticks",
+    "early_ticks": "early_ticks",
+    "empty_ticks": "empty_ticks",
+    "brake_ticks": "brake_ticks",
+    "brake_trips": "brake_trips",
+    "clamped_ticks": "clamps",
+    "nonfinite_inputs": "nonfinite_inputs",
+}
+"""The compensator's event counters: metric name -> attribute."""
 
 FloatArray = NDArray[np.float64]
 
@@ -55,6 +67,10 @@ class DelayCompensator(CompensatorCore):
             brake_timeout_ticks=None if timeout is None else math.ceil(timeout / cfg.sim.time_step_s),
             brake_gain=cfg.compensator.brake_gain_per_s,
         )
+
+    def counts(self) -> dict[str, int]:
+        """The compensator's event counters (:data:`COMPENSATOR_COUNTERS`), by metric name."""
+        return {name: int(getattr(self, attr)) for name, attr in COMPENSATOR_COUNTERS.items()}
 
     def receive(self, packet: ControlPacket, tick: int) -> bool:
         """Offer a packet that became available at ``tick``; False if it is not newer."""

@@ -21,7 +21,17 @@ from ..network.wire import ControlPacket, StatePacket
 from ..rules import ControllerCore, IdealLaw, ReferenceWindow
 from .lqr import axis_lqr_gain
 
-__all__ = ["ControlUnit", "ideal_law", "law_gain"]
+__all__ = ["UNIT_COUNTERS", "ControlUnit", "ideal_law", "law_gain"]
+
+UNIT_COUNTERS = (
+    "horizon_overruns",
+    "old_states",
+    "unanswered_states",
+    "nonfinite_plans",
+    "mpc_infeasible",
+    "mpc_overruns",
+)
+"""The control unit's event counters, by their metric names (attributes of the unit)."""
 
 FloatArray = NDArray[np.float64]
 
@@ -146,6 +156,10 @@ class ControlUnit(ControllerCore):
     def mpc_overruns(self) -> int:
         """MPC solves past the time budget that sent the braking sequence (0 for the LQR)."""
         return 0 if self.planner is None else int(self.planner.overruns)
+
+    def counts(self) -> dict[str, int]:
+        """The unit's event counters (:data:`UNIT_COUNTERS`), by their metric names."""
+        return {name: int(getattr(self, name)) for name in UNIT_COUNTERS}
 
     def on_state(self, packet: StatePacket) -> ControlPacket | None:
         """React to a state packet; None when it gets no answer (older than one already

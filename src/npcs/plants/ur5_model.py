@@ -28,10 +28,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..ur_models import UR_MODEL_NAMES, ur_model_data
-from .kernels import REFUSE_JOINT, REFUSE_SPEED, REFUSE_WORKSPACE, check_kernel, solve_linear
 
 if TYPE_CHECKING:
     from ..config import Config, URConfig
+    from .kernels import REFUSE_JOINT, REFUSE_SPEED, REFUSE_WORKSPACE, solve_linear
 
 __all__ = [
     "URModel",
@@ -72,6 +72,26 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+
+_FROM_KERNELS = frozenset({"REFUSE_WORKSPACE", "REFUSE_JOINT", "REFUSE_SPEED", "solve_linear"})
+
+
+def __getattr__(name: str) -> Any:
+    """The refusal bits and the compiled solver live with the arm's compiled code
+    (:mod:`npcs.plants.kernels`), imported on first use: the kinematics, the MJCF and the
+    report's pictures do not load numba."""
+    if name in _FROM_KERNELS:
+        from .kernels import REFUSE_JOINT, REFUSE_SPEED, REFUSE_WORKSPACE, solve_linear
+
+        found: dict[str, Any] = {
+            "REFUSE_JOINT": REFUSE_JOINT,
+            "REFUSE_SPEED": REFUSE_SPEED,
+            "REFUSE_WORKSPACE": REFUSE_WORKSPACE,
+            "solve_linear": solve_linear,
+        }
+        return found[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 # --------------------------------------------------------------------------- published data
 
@@ -697,6 +717,8 @@ class URLimits:
         jac : ndarray, shape (6, 6)
             TCP Jacobian at ``q``, translation rows first.
         """
+        from .kernels import check_kernel
+
         ws = self.workspace
         return int(
             check_kernel(

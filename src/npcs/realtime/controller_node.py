@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..config import Config
-from ..control.unit import ControlUnit
+from ..control.unit import UNIT_COUNTERS, ControlUnit
 from ..network.auth import REJECT_REASONS, ControllerGuard, Handshake, PlantGuard, connect
 from ..network.wire import MAX_VALUE, Header, Packet, StatePacket, WireError
 from ..reference import make_reference
@@ -43,12 +43,7 @@ COUNT_SLOTS = (
     "rows",
     "overflow",
     "sessions",
-    "old_states",
-    "horizon_overruns",
-    "unanswered_states",
-    "nonfinite_plans",
-    "mpc_infeasible",
-    "mpc_overruns",
+    *UNIT_COUNTERS,
     "hellos",
     "kernel_drops",
     *REJECT_REASONS,
@@ -263,7 +258,7 @@ class ControllerNode:
                 nbytes = -len(out)
         t_done = now()
         after = _unit_counts(unit)
-        for name, b, a in zip(UNIT_COUNTS, before, after, strict=True):
+        for name, b, a in zip(UNIT_COUNTERS, before, after, strict=True):
             if a != b:
                 self.log.add(name, a - b)
         rtt_sample = float(unit.last_rtt_sample) if unit.n_rtt != n_rtt else -1.0
@@ -353,19 +348,8 @@ def _never() -> Any:
     raise RuntimeError("the warm-up's control unit answered nothing")
 
 
-UNIT_COUNTS = (
-    "horizon_overruns",
-    "old_states",
-    "unanswered_states",
-    "nonfinite_plans",
-    "mpc_infeasible",
-    "mpc_overruns",
-)
-"""The control unit's counters the log keeps (summed over sessions)."""
-
-
 def _unit_counts(unit: ControlUnit) -> tuple[int, ...]:
-    return tuple(int(getattr(unit, name)) for name in UNIT_COUNTS)
+    return tuple(int(getattr(unit, name)) for name in UNIT_COUNTERS)
 
 
 def controller_summary(rows: FloatArray, counts: dict[str, int]) -> dict[str, Any]:
@@ -384,12 +368,7 @@ def controller_summary(rows: FloatArray, counts: dict[str, int]) -> dict[str, An
         "compute_time_p99_s": p99,
         "compute_time_max_s": pmax,
         "sessions": counts.get("sessions", 0),
-        "old_states": counts.get("old_states", 0),
-        "horizon_overruns": counts.get("horizon_overruns", 0),
-        "unanswered_states": counts.get("unanswered_states", 0),
-        "nonfinite_plans": counts.get("nonfinite_plans", 0),
-        "mpc_infeasible": counts.get("mpc_infeasible", 0),
-        "mpc_overruns": counts.get("mpc_overruns", 0),
+        **{name: counts.get(name, 0) for name in UNIT_COUNTERS},
         "log_overflow": counts.get("overflow", 0),
         "hellos_sent": counts.get("hellos", 0),
         "kernel_drops": counts.get("kernel_drops", 0),

@@ -385,14 +385,7 @@ class PlantNode:
             {
                 "late_ticks": run.late,
                 "missed_ticks": run.missed,
-                "stale_packets": comp.stale,
-                "hold_ticks": comp.hold_ticks,
-                "early_ticks": comp.early_ticks,
-                "empty_ticks": comp.empty_ticks,
-                "brake_ticks": comp.brake_ticks,
-                "brake_trips": comp.brake_trips,
-                "clamped_ticks": comp.clamps,
-                "nonfinite_inputs": comp.nonfinite_inputs,
+                **comp.counts(),
                 "control_packets_accepted": comp.accepted,
             }
         )

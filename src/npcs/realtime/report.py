@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..config import Config
-from ..control.unit import law_gain
+from ..control.unit import UNIT_COUNTERS, law_gain
 from ..metrics import AXIS_NAMES, PER_AXIS, metrics_from_trace
 from ..model import NOMINAL_THETA
 from ..network.auth import REJECT_REASONS
@@ -122,12 +122,7 @@ _CONTROLLER_ONLY = (
     "control_packets_sent",
     "control_bytes",
     "controller_bytes_per_s",
-    "old_states",
-    "horizon_overruns",
-    "unanswered_states",
-    "nonfinite_plans",
-    "mpc_infeasible",
-    "mpc_overruns",
+    *UNIT_COUNTERS,
     "controller_compute_p50_s",
     "controller_compute_p99_s",
 )

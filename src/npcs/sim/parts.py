@@ -104,20 +104,8 @@ def finish_metrics(
         "control_packets_sent": parts.forward.sent,
         "control_packets_delivered": control_delivered,
         "control_bytes": control_bytes,
-        "stale_packets": comp.stale,
-        "old_states": unit.old_states,
-        "hold_ticks": comp.hold_ticks,
-        "early_ticks": comp.early_ticks,
-        "empty_ticks": comp.empty_ticks,
-        "brake_ticks": comp.brake_ticks,
-        "brake_trips": comp.brake_trips,
-        "clamped_ticks": comp.clamps,
-        "horizon_overruns": unit.horizon_overruns,
-        "unanswered_states": unit.unanswered_states,
-        "nonfinite_plans": unit.nonfinite_plans,
-        "nonfinite_inputs": comp.nonfinite_inputs,
-        "mpc_infeasible": unit.mpc_infeasible,
-        "mpc_overruns": unit.mpc_overruns,
+        **comp.counts(),
+        **unit.counts(),
     }
     compute = (
         (unit.compute_percentile(50.0), unit.compute_percentile(99.0)) if unit.n_compute else (None, None)
