@@ -16,7 +16,8 @@ from ..experiments.stats import FULL_SEEDS, column, group, summarise
 from ..experiments.store import read_table
 from ..result import read_trace
 from . import controllers as _controllers
-from .figures import FIGURES, draw_all
+from .draw import draw_figures
+from .figures import FIGURES, _plt, draw_all
 from .page import Page
 
 __all__ = ["build_report", "BASE_CONFIG"]
@@ -171,11 +172,15 @@ def build_report(
     command: str | None = None,
     meta: dict[str, str] | None = None,
     base: Config | None = None,
+    jobs: int = 2,
+    isolate: bool = True,
 ) -> tuple[list[Claim], list[str]]:
     """Draw the figures and write report.md / report.html from ``out_dir/results.parquet``.
 
     ``base`` is the plan's base config; when None it is read from ``base_config.toml`` in
-    ``out_dir`` if there is one, else the defaults. Returns the claims and the figures drawn.
+    ``out_dir`` if there is one, else the defaults. The figures are drawn in processes of
+    their own, ``jobs`` at a time (:mod:`npcs.report.draw`), or with ``isolate=False`` in this
+    one (the same figures). Returns the claims and the figures drawn.
     """
     out = Path(out_dir)
     if base is None:
@@ -185,15 +190,17 @@ def build_report(
         base = load_config(path) if path.is_file() else Config()
     rows = read_table(out)
     failed = [r for r in rows if r.get("error")]
-    margins = margins_of(base)
 
     def load(rid: str) -> dict[str, np.ndarray]:
         return read_trace(out / "traces" / f"{rid}.parquet")
 
-    drawn = draw_all(rows, out, load, margins=margins, forgetting_factor=base.controller.forgetting_factor)
-    from .figures import _plt
-
-    drawn += _controllers.draw(_plt(), rows, out, load)
+    if isolate:
+        drawn = draw_figures(out, base, jobs=jobs)
+    else:
+        drawn = draw_all(
+            rows, out, load, margins=margins_of(base), forgetting_factor=base.controller.forgetting_factor
+        )
+        drawn += _controllers.draw(_plt(), rows, out, load)
     claims = evaluate_claims(rows, base)
 
     page = Page(title)

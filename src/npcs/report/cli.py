@@ -152,7 +152,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from .build import BASE_CONFIG
 
     atomic_write_text(out / BASE_CONFIG, config_to_toml(base_cfg))
-    claims, _ = build_report(out, command=command, meta=meta, base=base_cfg)
+    claims, _ = build_report(out, command=command, meta=meta, base=base_cfg, jobs=args.jobs)
     print(_summary_line(summary, store, specs), file=sys.stderr)
     _print_claims(claims)
     _print_report_paths(out)

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..experiments.stats import column, group, one_sided, paired, summarise
 
-__all__ = ["draw_all", "FIGURES"]
+__all__ = ["draw_all", "draw_plots", "draw_arm", "FIGURES"]
 
 FIGURES: dict[str, str] = {
     "estimator.png": "Parameter tracking of the estimator (offline)",
@@ -400,8 +400,22 @@ def draw_all(
     """Draw every figure the rows allow into ``out_dir``; returns the file names drawn.
 
     ``margins`` (:class:`npcs.experiments.claims.Margins`) adds the analytic delay margins to
-    the delay figure; ``forgetting_factor`` is the shared λ marked in the λ figure.
+    the delay figure; ``forgetting_factor`` is the shared λ marked in the λ figure. The same
+    as :func:`draw_plots` followed by :func:`draw_arm`.
     """
+    drawn = draw_plots(rows, out_dir, load_trace, margins=margins, forgetting_factor=forgetting_factor)
+    return drawn + draw_arm(rows, out_dir, load_trace)
+
+
+def draw_plots(
+    rows: Sequence[dict[str, Any]],
+    out_dir: str | Path,
+    load_trace: Callable[[str], dict[str, np.ndarray]],
+    *,
+    margins: Any = None,
+    forgetting_factor: float = 0.98,
+) -> list[str]:
+    """The figures of the axis experiments and the real-time runs (all but the arm's)."""
     plt = _plt()
     out = Path(out_dir)
     drawn: list[str] = []
@@ -440,18 +454,28 @@ def draw_all(
         _estimators_figure(plt, g, out, drawn)
     _gap_figure(plt, rows, out, drawn)
     drawn += _realtime_figures(plt, rows, out)
-    drawn += _arm_figures(rows, out, load_trace)
     return drawn
 
 
-def _arm_figures(
-    rows: Sequence[dict[str, Any]], out: Path, load_trace: Callable[[str], dict[str, np.ndarray]]
+def draw_arm(
+    rows: Sequence[dict[str, Any]],
+    out_dir: str | Path,
+    load_trace: Callable[[str], dict[str, np.ndarray]],
+    *,
+    isolate: bool = False,
 ) -> list[str]:
+    """The arm's figures: its TCP paths in 3-D and the offscreen rendering.
+
+    ``isolate``: render the arm in a process of its own (:func:`npcs.report.robot.render_arm`'s
+    ``isolate``), whose offscreen buffers go when it exits.
+    """
     arm_traces = [r for r in rows if r["experiment"] == "arm" and r.get("has_trace")]
     if not arm_traces:
         return []
+    _plt()  # the report's style, as for every figure
     from .robot import plot_paths_3d, render_arm
 
+    out = Path(out_dir)
     drawn: list[str] = []
     for r in arm_traces:
         tr = load_trace(r["run_id"])
@@ -463,7 +487,7 @@ def _arm_figures(
         drawn.append(name)
         if paper:
             f = float(_ARM_TURN_S)
-            render_arm(tr, out / "arm.png", tail_s=f)
+            render_arm(tr, out / "arm.png", tail_s=f, isolate=isolate)
             drawn.append("arm.png")
     return drawn
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import itertools
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -24,7 +25,7 @@ from numpy.typing import NDArray
 from ..config import Config
 from ..plants.ur5_model import arm_joint_path
 
-__all__ = ["plot_paths_3d", "render_arm", "animate_arm", "arm_joint_path", "gl_context"]
+__all__ = ["plot_paths_3d", "render_arm", "render_scene", "animate_arm", "arm_joint_path", "gl_context"]
 
 FloatArray = NDArray[np.float64]
 Source = Config | dict[str, FloatArray]
@@ -192,6 +193,8 @@ class _MujocoView:
         off = self.model.vis.global_
         if width > off.offwidth or height > off.offheight:
             raise ValueError(f"image larger than {off.offwidth} x {off.offheight}")
+        # the offscreen buffers no larger than the picture (the same pixels, less memory)
+        off.offwidth, off.offheight = width, height
         self.data = mujoco.MjData(self.model)
         self.width, self.height = width, height
         self.ctx, self.backend = gl_context(width, height)
@@ -326,6 +329,7 @@ def render_arm(
     width: int = 960,
     height: int = 720,
     backend: Literal["auto", "mujoco", "matplotlib"] = "auto",
+    isolate: bool = False,
 ) -> str:
     """A picture of the arm following its path: the arm at ``at_s`` and the TCP path up to it.
 
@@ -342,6 +346,10 @@ def render_arm(
     backend : {'auto', 'mujoco', 'matplotlib'}
         'auto' renders with MuJoCo offscreen and falls back to matplotlib when no OpenGL
         context can be made.
+    isolate : bool
+        Render in a fresh process of its own (``python -m npcs.report.draw render``): the
+        OpenGL context and MuJoCo's offscreen buffers, a few hundred MB with a software
+        renderer, go when it exits. The picture is the same.
 
     Returns
     -------
@@ -350,7 +358,26 @@ def render_arm(
     """
     cfg, path, ref, p = _scene_of(source, at_s, tail_s)
     q = arm_joint_path(p[None, :], cfg)[0]
-    out = Path(path_png)
+    if isolate:
+        from .draw import render_in_process
+
+        return render_in_process(q, path, ref, Path(path_png), width, height, backend)
+    return render_scene(q, path, ref, Path(path_png), width, height, backend)
+
+
+def render_scene(
+    q: FloatArray,
+    path: FloatArray,
+    ref: FloatArray,
+    out: Path,
+    width: int,
+    height: int,
+    backend: Literal["auto", "mujoco", "matplotlib"] = "auto",
+    style: Callable[[], Any] | None = None,
+) -> str:
+    """:func:`render_arm` of a solved scene: the arm at joint angles ``q`` [rad], the TCP
+    path ``path`` and the reference ``ref`` (shape (n, 3) [m]) into the PNG ``out``;
+    ``style`` is called before the matplotlib fallback draws (to set its style)."""
     if backend != "matplotlib":
         try:
             view = _MujocoView(width, height)
@@ -365,6 +392,8 @@ def render_arm(
                 view.close()
             _save_png(_with_legend(img, [("actual TCP path", _PATH_RGBA), ("reference", _REF_RGBA)]), out)
             return f"mujoco:{view.backend}"
+    if style is not None:
+        style()
     _save_png(_chain_image(q, path, ref, (width, height)), out)
     return "matplotlib"
 
