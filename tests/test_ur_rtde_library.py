@@ -11,6 +11,7 @@ import ast
 import contextlib
 import inspect
 import json
+import os
 import re
 import subprocess
 import sys
@@ -55,12 +56,18 @@ def _machine_lock(host: str) -> Iterator[None]:
     """One controller on ``host`` at a time across this machine's test runs."""
     import fcntl
 
-    with open(f"/tmp/npcs-ur-controller-{host}.lock", "w") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+    # opened read-only (all flock needs), so a lock file another user created serves as well
+    # (without O_CREAT first: /tmp's protected_regular refuses O_CREAT on another's file)
+    path = f"/tmp/npcs-ur-controller-{host}.lock"
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        fd = os.open(path, os.O_RDONLY | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 # ---------------------------------------------------------------------- the adapter's calls
