@@ -6,6 +6,7 @@ import functools
 import json
 import math
 import os
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -99,15 +100,33 @@ def _gain(key: tuple[float, float, float, float, float]) -> tuple[float, float]:
     return k1, k2
 
 
+@functools.lru_cache(maxsize=1)
+def _scipy_version() -> str:
+    """scipy's version, read from its ``version.py`` without importing scipy (about 0.05 s of
+    CPU a process otherwise); the import's ``__version__`` where the file is not there."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("scipy")
+    for where in (spec.submodule_search_locations or []) if spec is not None else []:
+        try:
+            text = (Path(where) / "version.py").read_text(encoding="utf-8")
+        except OSError:
+            continue
+        found = re.search(r"^version\s*=\s*['\"]([^'\"]+)['\"]", text, re.M)
+        if found:
+            return found.group(1)
+    import scipy
+
+    return str(scipy.__version__)
+
+
 def cached_gain(
     kind: str, key: tuple[float, ...], solve: Callable[[], tuple[float, ...]], *, size: int
 ) -> tuple[float, ...]:
     """A gain from the file cache, keyed by ``kind``, ``key`` and scipy's version (the same
     solver, the same bits), else ``solve()``'s (remembered when finite; a solver error gives
     infinities)."""
-    import scipy
-
-    name = f"{scipy.__version__}|{kind}|{key!r}"
+    name = f"{_scipy_version()}|{kind}|{key!r}"
     hit = _disk().get(name)
     if isinstance(hit, list) and len(hit) == size:
         return tuple(float(v) for v in hit)
