@@ -15,7 +15,7 @@ from typing import Any, Literal
 from ..config import build_config, config_to_dict
 from .store import ResultStore, RunSpec
 
-__all__ = ["SweepSummary", "execute", "run_one"]
+__all__ = ["SweepSummary", "execute", "release_workers", "run_one"]
 
 Backend = Literal["loky", "dask"]
 
@@ -121,6 +121,14 @@ def _iter_dask(todo: list[dict[str, Any]], jobs: int, scheduler: str | None) -> 
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def release_workers() -> None:
+    """End the local worker processes now (loky keeps idle ones for minutes, each holding the
+    memory of the runs it ran); a later :func:`execute` starts new ones."""
+    from joblib.externals.loky import get_reusable_executor
+
+    get_reusable_executor().shutdown(wait=True)
 
 
 def execute(

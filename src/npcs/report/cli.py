@@ -82,7 +82,7 @@ def _read_meta(out: Path) -> dict[str, Any]:
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from ..experiments.paper import FULL, QUICK, paper_plan
-    from ..experiments.runner import execute
+    from ..experiments.runner import execute, release_workers
     from .build import build_report
 
     _check_exec(args)
@@ -137,6 +137,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         summary.wall_time_s += rt_summary.wall_time_s
         specs = [*specs, *rt_specs]
     store.write_table(specs)
+    if args.backend == "loky":
+        release_workers()  # their memory, before the figures' processes start
     command = (
         "npcs " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["reproduce"] else None
     )

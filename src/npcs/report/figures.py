@@ -462,18 +462,20 @@ def draw_arm(
     out_dir: str | Path,
     load_trace: Callable[[str], dict[str, np.ndarray]],
     *,
-    isolate: bool = False,
+    render: Callable[..., Any] | None = None,
 ) -> list[str]:
     """The arm's figures: its TCP paths in 3-D and the offscreen rendering.
 
-    ``isolate``: render the arm in a process of its own (:func:`npcs.report.robot.render_arm`'s
-    ``isolate``), whose offscreen buffers go when it exits.
+    ``render`` stands for :func:`npcs.report.robot.render_arm` (same arguments), to render
+    elsewhere (:mod:`npcs.report.draw` renders in a process of its own).
     """
     arm_traces = [r for r in rows if r["experiment"] == "arm" and r.get("has_trace")]
     if not arm_traces:
         return []
     _plt()  # the report's style, as for every figure
     from .robot import plot_paths_3d, render_arm
+
+    render = render_arm if render is None else render
 
     out = Path(out_dir)
     drawn: list[str] = []
@@ -487,7 +489,7 @@ def draw_arm(
         drawn.append(name)
         if paper:
             f = float(_ARM_TURN_S)
-            render_arm(tr, out / "arm.png", tail_s=f, isolate=isolate)
+            render(tr, out / "arm.png", tail_s=f)
             drawn.append("arm.png")
     return drawn
 

@@ -25,7 +25,15 @@ from numpy.typing import NDArray
 from ..config import Config
 from ..plants.ur5_model import arm_joint_path
 
-__all__ = ["plot_paths_3d", "render_arm", "render_scene", "animate_arm", "arm_joint_path", "gl_context"]
+__all__ = [
+    "plot_paths_3d",
+    "render_arm",
+    "render_scene",
+    "solved_scene",
+    "animate_arm",
+    "arm_joint_path",
+    "gl_context",
+]
 
 FloatArray = NDArray[np.float64]
 Source = Config | dict[str, FloatArray]
@@ -329,7 +337,6 @@ def render_arm(
     width: int = 960,
     height: int = 720,
     backend: Literal["auto", "mujoco", "matplotlib"] = "auto",
-    isolate: bool = False,
 ) -> str:
     """A picture of the arm following its path: the arm at ``at_s`` and the TCP path up to it.
 
@@ -346,23 +353,23 @@ def render_arm(
     backend : {'auto', 'mujoco', 'matplotlib'}
         'auto' renders with MuJoCo offscreen and falls back to matplotlib when no OpenGL
         context can be made.
-    isolate : bool
-        Render in a fresh process of its own (``python -m npcs.report.draw render``): the
-        OpenGL context and MuJoCo's offscreen buffers, a few hundred MB with a software
-        renderer, go when it exits. The picture is the same.
 
     Returns
     -------
     str
         The backend used: 'mujoco:<gl>' or 'matplotlib'.
     """
-    cfg, path, ref, p = _scene_of(source, at_s, tail_s)
-    q = arm_joint_path(p[None, :], cfg)[0]
-    if isolate:
-        from .draw import render_in_process
-
-        return render_in_process(q, path, ref, Path(path_png), width, height, backend)
+    q, path, ref = solved_scene(source, at_s, tail_s)
     return render_scene(q, path, ref, Path(path_png), width, height, backend)
+
+
+def solved_scene(
+    source: Source, at_s: float | None = None, tail_s: float | None = None
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """What :func:`render_arm` draws: the joint angles of the pose [rad], the TCP path and
+    the reference path (shape (n, 3) [m])."""
+    cfg, path, ref, p = _scene_of(source, at_s, tail_s)
+    return arm_joint_path(p[None, :], cfg)[0], path, ref
 
 
 def render_scene(
