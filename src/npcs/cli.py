@@ -103,6 +103,7 @@ COMMANDS: dict[str, str] = {
     "trace": "npcs.traces.cli",
     "export": "npcs.export",
     "wireshark": "npcs.wireshark.cli",
+    "analyze": "npcs.analysis.cli",
 }
 """Every sub-command beside ``simulate`` and the module that defines it (``register(sub)``)."""
 

@@ -1,0 +1,282 @@
+"""Stationary moments of the lifted loop as a Markov jump linear system.
+
+The network is a Markov chain of modes (a single mode for independent losses; the joint
+Gilbert-Elliott states otherwise). In mode ``i`` a step is one of several branches
+(:class:`~npcs.analysis.lifted.Branch`), each a matrix on ``xi = [z | n | w]``; the noise is
+white, the reference ``w`` a rotation of uniform phase. With ``S_i = E[z z' 1{mode = i}]``,
+``C_i = E[z w' 1{mode = i}]``, ``pi`` the stationary distribution and ``P`` the transition
+matrix (row: from), the stationary moments solve
+
+    C_j = sum_i P_ij  E_i[A] [C_i; 0; pi_i Sw] Rot'
+    S_j = sum_i P_ij  E_i[A X_i A'],   X_i = [[S_i, 0, C_i], [0, pi_i W, 0], [C_i', 0, pi_i Sw]]
+
+where ``E_i`` averages the branches of mode ``i``. The first is a small dense linear system;
+the second is ``(I - T) S = F`` with ``T`` positive, solved by GMRES. The loop is mean-square
+stable when the spectral radius of ``T`` (restricted to the networked loop, the ideal being
+stable by design) is below one; ARPACK finds it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse.linalg
+from numpy.typing import NDArray
+
+from .lifted import Branch, LiftedLoop
+
+__all__ = ["NetworkModes", "Moments", "stationary_moments", "ms_spectral_radius"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class NetworkModes:
+    """A Markov chain of network modes, each with its branches (probabilities summing to 1)."""
+
+    transition: FloatArray
+    stationary: FloatArray
+    branches: tuple[tuple[Branch, ...], ...]
+
+    @property
+    def n_modes(self) -> int:
+        return len(self.branches)
+
+
+@dataclass(frozen=True)
+class Moments:
+    """Stationary moments of the lifted state: total ``E[z z']``, ``E[z w']`` and ``E[u^2]``
+    (the input the plant applies), and how the solve went."""
+
+    s: FloatArray
+    c: FloatArray
+    u2: float
+    iterations: int
+    residual: float
+    ms_stable: bool
+
+
+class _Groups:
+    """A mode's branches grouped by RTT estimate (branches with the same estimate share the
+    answer and differ only in when it arrives: their ``keep`` vectors average)."""
+
+    def __init__(self, loop: LiftedLoop, branches: tuple[Branch, ...]) -> None:
+        acc: dict[int | None, tuple[float, FloatArray]] = {}
+        for b in branches:
+            if b.probability <= 0.0:
+                continue
+            p0, k0 = acc.get(b.rtt_estimate, (0.0, np.zeros(loop.L)))
+            acc[b.rtt_estimate] = (p0 + b.probability, k0 + b.probability * b.keep)
+        self.items = [(est, p, keep / p, loop.pre(est)) for est, (p, keep) in acc.items()]
+        self.loop = loop
+        post = loop.post
+        self.mean = sum(
+            (p * (post @ loop.mix_mean(keep) @ pre) for _, p, keep, pre in self.items),
+            np.zeros((loop.n, loop.nb)),
+        )
+
+    def second(self, x: FloatArray) -> FloatArray:
+        """E[A X A'] (n x n) over the branches, for a moment ``x`` (nb x nb) of xi."""
+        loop = self.loop
+        post = loop.post
+        out = np.zeros((loop.n, loop.n))
+        for _, p, keep, pre in self.items:
+            y = pre @ x @ pre.T
+            out += p * (post @ loop.mix_second(y, keep) @ post.T)
+        return out
+
+    def u_second(self, x: FloatArray) -> float:
+        """E[u^2] of the applied input (the register's head after the answer)."""
+        loop = self.loop
+        k = loop.kdim
+        total = 0.0
+        for _, p, keep, pre in self.items:
+            y = pre @ x @ pre.T
+            total += p * float(loop.mix_second(y, keep)[k, k])
+        return total
+
+
+def _augment(
+    loop: LiftedLoop, s: FloatArray, c: FloatArray, weight: float, w: FloatArray, sw: FloatArray
+) -> FloatArray:
+    n = loop.n
+    x = np.zeros((loop.nb, loop.nb))
+    x[:n, :n] = s
+    x[:n, n + 2 :] = c
+    x[n + 2 :, :n] = c.T
+    x[n : n + 2, n : n + 2] = weight * w
+    x[n + 2 :, n + 2 :] = weight * sw
+    return x
+
+
+def _mix(p: FloatArray, parts: list[FloatArray], j: int) -> FloatArray:
+    """``sum_i P_ij parts[i]``."""
+    out = np.zeros_like(parts[0])
+    for i, part in enumerate(parts):
+        if p[i, j] != 0.0:
+            out += p[i, j] * part
+    return out
+
+
+class _Stein:
+    """``X = A X A' + R`` for a stable ``A`` by doubling: the sum of ``A^k R A'^k`` over
+    ``k < 2^levels`` (a preconditioner: the solve's accuracy is GMRES's)."""
+
+    def __init__(self, a: FloatArray, levels: int = 11) -> None:
+        self.powers = [a]
+        for _ in range(levels - 1):
+            self.powers.append(self.powers[-1] @ self.powers[-1])
+
+    def solve(self, r: FloatArray) -> FloatArray:
+        y = r
+        for p in self.powers:
+            y = y + p @ y @ p.T
+        return y
+
+
+def stationary_moments(
+    loop: LiftedLoop, modes: NetworkModes, *, tol: float = 1e-10, maxiter: int = 200
+) -> Moments:
+    """Solve the stationary moment equations above, the noise's and the reference's parts
+    apart (each to its own scale), and ``(I - T) S = I`` for the mean-square test: a positive
+    definite solution exists exactly when the spectral radius of ``T`` is below one."""
+    spec = loop.spec
+    n, nm = loop.n, modes.n_modes
+    w, sw, rot = spec.noise_moment(), spec.reference_moment(), spec.rotation()
+    groups = [_Groups(loop, b) for b in modes.branches]
+    p, pi = modes.transition, modes.stationary
+    # C: vec(C_j) = sum_i P_ij (Rot kron Abar_i[:, :n]) vec(C_i) + sum_i P_ij pi_i vec(Abar_i[:, w] Sw Rot')
+    iw = loop.iw
+    a_zz = [g.mean[:, :n] for g in groups]
+    big = np.eye(nm * n * 2)
+    rhs = np.zeros(nm * n * 2)
+    for j in range(nm):
+        for i in range(nm):
+            if p[i, j] == 0.0:
+                continue
+            big[j * 2 * n : (j + 1) * 2 * n, i * 2 * n : (i + 1) * 2 * n] -= p[i, j] * np.kron(rot, a_zz[i])
+            rhs[j * 2 * n : (j + 1) * 2 * n] += (
+                p[i, j] * pi[i] * (groups[i].mean[:, iw : iw + 2] @ sw @ rot.T).ravel(order="F")
+            )
+    cvec = scipy.linalg.solve(big, rhs)
+    cs = [cvec[j * 2 * n : (j + 1) * 2 * n].reshape((n, 2), order="F") for j in range(nm)]
+    zero_c, zero_s, zero_w = np.zeros((n, 2)), np.zeros((n, n)), np.zeros((2, 2))
+
+    def forcing(noise: bool, reference: bool) -> FloatArray:
+        parts = [
+            groups[i].second(
+                _augment(
+                    loop,
+                    zero_s,
+                    cs[i] if reference else zero_c,
+                    pi[i],
+                    w if noise else zero_w,
+                    sw if reference else zero_w,
+                )
+            )
+            for i in range(nm)
+        ]
+        return np.concatenate([_mix(p, parts, j).ravel() for j in range(nm)])
+
+    solver = _Solver(loop, groups, modes, tol, maxiter)
+    s_noise = solver.solve(forcing(True, False))
+    s_ref = solver.solve(forcing(False, True))
+    ss = s_noise + s_ref
+    probe = np.concatenate([pi[j] * np.eye(n).ravel() for j in range(nm)])
+    try:
+        s_probe = solver.solve(probe).sum(axis=0)
+        keep = np.r_[0:2, 4:n]
+        ms_stable = bool(np.linalg.eigvalsh(s_probe[np.ix_(keep, keep)])[0] > 0.0)
+    except ArithmeticError:
+        ms_stable = False
+    u2 = sum(groups[i].u_second(_augment(loop, ss[i], cs[i], pi[i], w, sw)) for i in range(nm))
+    return Moments(ss.sum(axis=0), np.sum(cs, axis=0), float(u2), solver.count, solver.residual, ms_stable)
+
+
+class _Solver:
+    """GMRES on ``(I - T) S = F`` (stacked by mode), preconditioned by the Stein solve of the
+    mean loop."""
+
+    def __init__(
+        self, loop: LiftedLoop, groups: list[_Groups], modes: NetworkModes, tol: float, maxiter: int
+    ) -> None:
+        self.loop, self.groups, self.modes = loop, groups, modes
+        self.tol, self.maxiter = tol, maxiter
+        self.count = 0
+        self.residual = 0.0
+        n, nm = loop.n, modes.n_modes
+        pi = modes.stationary
+        self.zero_c, self.zero_w = np.zeros((n, 2)), np.zeros((2, 2))
+        abar = sum(pi[i] * g.mean[:, :n] for i, g in enumerate(groups))
+        self.stein = _Stein(np.asarray(abar))
+        size = nm * n * n
+        self.op = scipy.sparse.linalg.LinearOperator((size, size), matvec=self._matvec, dtype=float)
+        self.pre = scipy.sparse.linalg.LinearOperator((size, size), matvec=self._precondition, dtype=float)
+
+    def _matvec(self, vec: FloatArray) -> FloatArray:
+        self.count += 1
+        loop, n, nm = self.loop, self.loop.n, self.modes.n_modes
+        p = self.modes.transition
+        ss = np.asarray(vec).reshape(nm, n, n)
+        outs = [
+            self.groups[i].second(_augment(loop, ss[i], self.zero_c, 0.0, self.zero_w, self.zero_w))
+            for i in range(nm)
+        ]
+        t = np.concatenate([_mix(p, outs, j).ravel() for j in range(nm)])
+        return np.asarray(vec).ravel() - t
+
+    def _precondition(self, vec: FloatArray) -> FloatArray:
+        # the mean loop's Stein solve on the modes' total, shared out by pi
+        n, nm = self.loop.n, self.modes.n_modes
+        pi = self.modes.stationary
+        rs = np.asarray(vec).reshape(nm, n, n)
+        total = rs.sum(axis=0)
+        solved = self.stein.solve(total)
+        return np.concatenate([(rs[j] + pi[j] * (solved - total)).ravel() for j in range(nm)])
+
+    def solve(self, f: FloatArray) -> FloatArray:
+        n, nm = self.loop.n, self.modes.n_modes
+        scale = float(np.linalg.norm(f))
+        if scale == 0.0:
+            return np.zeros((nm, n, n))
+        sol, info = scipy.sparse.linalg.gmres(
+            self.op, f / scale, rtol=self.tol, atol=0.0, restart=60, maxiter=self.maxiter, M=self.pre
+        )
+        resid = float(np.linalg.norm(self._matvec(sol) - f / scale))
+        self.count -= 1
+        self.residual = max(self.residual, resid)
+        if info != 0 or not np.isfinite(resid) or resid > 1e3 * self.tol:
+            raise ArithmeticError(f"the moment equations did not converge (residual {resid:.2g})")
+        ss = sol.reshape(nm, n, n) * scale
+        return np.asarray(0.5 * (ss + np.transpose(ss, (0, 2, 1))))
+
+
+def ms_spectral_radius(loop: LiftedLoop, modes: NetworkModes, *, tol: float = 1e-10) -> float:
+    """Spectral radius of the second-moment operator of the networked loop (the ideal left
+    out): below one exactly when the loop is mean-square stable."""
+    n, nm = loop.n, modes.n_modes
+    keep = np.r_[0:2, 4:n]
+    m = keep.size
+    groups = [_Groups(loop, b) for b in modes.branches]
+    p = modes.transition
+    w = np.zeros((2, 2))
+
+    def matvec(vec: FloatArray) -> FloatArray:
+        ss = np.asarray(vec).reshape(nm, m, m)
+        outs = []
+        for i in range(nm):
+            full = np.zeros((n, n))
+            full[np.ix_(keep, keep)] = ss[i]
+            outs.append(
+                groups[i].second(_augment(loop, full, np.zeros((n, 2)), 0.0, w, w))[np.ix_(keep, keep)]
+            )
+        return np.concatenate([_mix(p, outs, j).ravel() for j in range(nm)])
+
+    size = nm * m * m
+    op = scipy.sparse.linalg.LinearOperator((size, size), matvec=matvec, dtype=float)
+    v0 = np.tile(np.eye(m).ravel(), nm)
+    # a few Ritz values (one alone converges poorly on this non-normal operator)
+    vals = scipy.sparse.linalg.eigs(op, k=3, which="LM", v0=v0, tol=tol, return_eigenvectors=False)
+    return float(np.max(np.abs(vals)))
