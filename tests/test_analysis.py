@@ -1,0 +1,253 @@
+"""npcs.analysis against independent oracles: the compact delayed loop's eigenvalues,
+python-control's margins, a Monte Carlo run of the jump linear system, the simulator, and the
+command line's keys and errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from npcs import load_config
+from npcs.analysis import analyze, boundary_rtt_ticks, constant_rtt_radius, delay_margin, simulate_check
+from npcs.analysis.core import _point, network_modes
+from npcs.analysis.lifted import Branch, LiftedLoop, LoopSpec
+from npcs.analysis.mjls import stationary_moments
+from npcs.cli import main
+from npcs.control.lqr import axis_lqr_gain
+
+T = 0.008
+GAIN = axis_lqr_gain((1.0, 0.5), 0.1)
+EXACT = ["plant.variation=none", "controller.use_estimator=false"]
+
+
+def constant_rtt(d: int) -> list[str]:
+    half = 0.5 * d * T - 1e-7
+    return [
+        f"network.{c}.delay.{k}" for c in ("forward", "feedback") for k in ("kind=constant", f"base_s={half}")
+    ]
+
+
+def loss(kind: str, rate: float, *extra: str) -> list[str]:
+    return [
+        f"network.{c}.loss.{k}"
+        for c in ("forward", "feedback")
+        for k in (f"kind={kind}", f"rate={rate}", *extra)
+    ]
+
+
+def compact_radius(d: int) -> float:
+    """x[k+1] = Phi x[k] - Gamma K x[k-d] over d + 1 stacked states (test_stability's oracle)."""
+    phi = np.array([[1.0, T], [0.0, 1.0]])
+    gamma = np.array([0.5 * T * T, T])
+    n = 2 * (d + 1)
+    a = np.zeros((n, n))
+    a[0:2, 0:2] = phi
+    a[0:2, 2 * d : 2 * d + 2] -= np.outer(gamma, GAIN)
+    for i in range(1, d + 1):
+        a[2 * i : 2 * i + 2, 2 * (i - 1) : 2 * i] = np.eye(2)
+    return float(np.max(np.abs(np.linalg.eigvals(a))))
+
+
+@pytest.mark.parametrize("mode", ["paper", "delayed_lqr"])
+def test_boundary_without_predictor_is_46_stable_47_unstable(mode: str) -> None:
+    spec = LoopSpec(T, (float(GAIN[0]), float(GAIN[1])), mode=mode)  # type: ignore[arg-type]
+    radii = {d: constant_rtt_radius(spec, d) for d in (0, 10, 45, 46, 47, 48)}
+    for d, r in radii.items():
+        assert r == pytest.approx(compact_radius(d), abs=1e-9)
+    assert radii[46] < 1.0 < radii[47]
+    assert boundary_rtt_ticks(spec) == 47
+
+
+def test_predictor_with_exact_model_keeps_the_delay_free_poles() -> None:
+    # every prediction is exact: the lifted loop's radius is that of Phi - Gamma K at any RTT
+    # the window covers
+    spec = LoopSpec(T, (float(GAIN[0]), float(GAIN[1])), mode="predictor")
+    phi = np.array([[1.0, T], [0.0, 1.0]])
+    gamma = np.array([0.5 * T * T, T])
+    free = float(np.max(np.abs(np.linalg.eigvals(phi - np.outer(gamma, GAIN)))))
+    for d in (0, 31, 60, 92):
+        assert constant_rtt_radius(spec, d) == pytest.approx(free, abs=1e-9)
+
+
+@pytest.mark.parametrize(
+    "q,r,damping", [((1.0, 0.5), 0.1, 0.0), ((4.0, 0.1), 0.5, 0.0), ((1.0, 0.5), 0.1, -0.5)]
+)
+def test_delay_margin_equals_python_control(q: tuple[float, float], r: float, damping: float) -> None:
+    control = pytest.importorskip("control")
+    k = axis_lqr_gain(q, r)
+    a = np.array([[0.0, 1.0], [0.0, damping]])
+    b = np.array([[0.0], [1.0]])
+    _, pm, _, wcp = control.margin(control.ss(a, b, k.reshape(1, 2), 0.0))
+    assert delay_margin(a, b, k).delay_s == pytest.approx(np.deg2rad(pm) / wcp, abs=1e-6)
+
+
+def _monte_carlo(loop: LiftedLoop, modes, rtt_pmf: np.ndarray, chains: int, steps: int, seed: int) -> float:
+    """E[e1^2] of the jump linear system by simulation, chains in parallel: each step draws a
+    branch of the chain's mode, and for an arriving answer its round trip."""
+    rng = np.random.default_rng(seed)
+    spec = loop.spec
+    cache: dict[tuple[int | None, int | None], np.ndarray] = {}
+
+    def matrix(est: int | None, d: int | None) -> np.ndarray:
+        if (est, d) not in cache:
+            keep = np.ones(loop.L)
+            if est is not None and d is not None:
+                pmf = np.zeros(d + 1)
+                pmf[d] = 1.0
+                keep = loop.keep_for(est, pmf)
+            cache[(est, d)] = loop.step_matrix(Branch(1.0, est, keep))
+        return cache[(est, d)]
+
+    z = np.zeros((chains, loop.n))
+    phase = rng.uniform(0.0, 2.0 * np.pi, chains)
+    w = spec.amplitude * np.stack([np.sin(phase), np.cos(phase)], axis=1)
+    rot = spec.rotation()
+    mode = rng.choice(modes.n_modes, size=chains, p=modes.stationary)
+    cum = np.cumsum(modes.transition, axis=1)
+    acc, count = 0.0, 0
+    for step in range(steps):
+        xi = np.concatenate([z, spec.noise_std * rng.standard_normal((chains, 2)), w], axis=1)
+        new = np.empty_like(z)
+        for m in range(modes.n_modes):
+            rows = np.nonzero(mode == m)[0]
+            branches = modes.branches[m]
+            probs = np.array([b.probability for b in branches])
+            pick = rng.choice(len(branches), size=rows.size, p=probs / probs.sum())
+            for bi, b in enumerate(branches):
+                sel = rows[pick == bi]
+                if sel.size == 0:
+                    continue
+                if b.rtt_estimate is None or b.keep.min() == 1.0:
+                    new[sel] = xi[sel] @ matrix(b.rtt_estimate, None).T
+                    continue
+                ds = rng.choice(rtt_pmf.size, size=sel.size, p=rtt_pmf)
+                for d in np.unique(ds):
+                    s2 = sel[ds == d]
+                    new[s2] = xi[s2] @ matrix(b.rtt_estimate, int(d)).T
+        z = new
+        w = w @ rot.T
+        u = rng.random(chains)
+        mode = np.array([int(np.searchsorted(cum[m], x)) for m, x in zip(mode, u, strict=True)])
+        if step >= steps // 3:
+            acc += float(np.mean(z[:, 2] ** 2))
+            count += 1
+    return acc / count
+
+
+@pytest.mark.parametrize(
+    "network",
+    [
+        loss("bernoulli", 0.2),
+        loss("gilbert", 0.2, "mean_burst=2"),
+        [
+            *loss("bernoulli", 0.1),
+            "network.forward.delay.kind=uniform",
+            "network.forward.delay.jitter_s=0.012",
+        ],
+    ],
+    ids=["bernoulli", "gilbert-elliott", "iid-delay"],
+)
+def test_moments_match_a_monte_carlo_run_of_the_jump_system(network: list[str]) -> None:
+    # a small loop (3-tick RTT, 4-value window) so that the Monte Carlo run is long enough
+    sets = [
+        *EXACT,
+        "controller.delay_margin=4",
+        "controller.horizon=12",
+        "network.forward.delay.base_s=0.0119999",
+        "network.feedback.delay.kind=constant",
+        "network.feedback.delay.base_s=0.0119999",
+        *([] if "network.forward.delay.kind=uniform" in network else ["network.forward.delay.kind=constant"]),
+        *network,
+    ]
+    cfg = load_config(None, sets)
+    pt = _point(cfg)
+    est_max = max(e for e, _ in pt.rtt.estimates(8))
+    loop = LiftedLoop(pt.spec, LiftedLoop.needed_length(pt.spec, pt.rtt.max_rtt, est_max))
+    modes = network_modes(loop, pt.rtt, pt.feedback, pt.forward)
+    predicted = stationary_moments(loop, modes).s[2, 2]
+    simulated = _monte_carlo(loop, modes, pt.rtt.rtt_pmf, chains=400, steps=1500, seed=3)
+    assert simulated == pytest.approx(predicted, rel=0.06)
+
+
+def test_mean_square_instability_beyond_the_boundary() -> None:
+    cfg = load_config(None, [*EXACT, "controller.use_predictor=false", *constant_rtt(47)])
+    out = analyze(cfg, boundary=False)
+    assert out["spectral_radius"] > 1.0 and out["ms_stable"] is False
+    assert out["expected_rss"] == float("inf")
+    stable = analyze(load_config(None, [*EXACT, "controller.use_predictor=false", *constant_rtt(46)]))
+    assert stable["ms_stable"] is True and np.isfinite(stable["expected_rss"])
+
+
+@pytest.mark.parametrize(
+    "sets,rel",
+    [
+        # without predictor the reference's lag dominates: nearly deterministic
+        (["controller.use_predictor=false", *constant_rtt(20), *loss("bernoulli", 0.1)], 0.05),
+        # with the predictor only the noise's paths differ: the median of 20 runs within 10 %
+        ([*constant_rtt(31), *loss("bernoulli", 0.1)], 0.10),
+    ],
+    ids=["no-predictor", "predictor"],
+)
+def test_expected_rss_matches_the_simulated_median(sets: list[str], rel: float) -> None:
+    cfg = load_config(None, [*EXACT, *sets])
+    predicted = analyze(cfg, boundary=False)["expected_rss"]
+    simulated = simulate_check(cfg, seeds=20)
+    assert simulated["simulated_unstable"] == 0 and simulated["simulated_clamped_runs"] == 0
+    assert predicted == pytest.approx(simulated["simulated_rss_median"], rel=rel)
+
+
+REQUIRED = {
+    "delay_margin_s",
+    "boundary_rtt_ticks",
+    "spectral_radius",
+    "ms_stable",
+    "expected_cost",
+    "expected_rss",
+    "method",
+}
+
+
+def test_cli_json_has_the_keys_and_check_adds_the_ratio(capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["analyze", *(f"--set={s}" for s in [*EXACT, *constant_rtt(31), *loss("bernoulli", 0.1)])]
+    assert main([*args, "--json", "--check", "--seeds", "3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert REQUIRED | {"simulated_rss_median", "ratio"} <= set(out)
+    assert out["boundary_rtt_ticks"] is None or out["boundary_rtt_ticks"] > 92
+    assert out["ratio"] == pytest.approx(out["expected_rss"] / out["simulated_rss_median"])
+    assert 0.5 < out["ratio"] < 2.0
+
+
+def test_cli_grid_writes_table_and_maps(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    import pandas as pd
+
+    args = ["analyze", *(f"--set={s}" for s in [*EXACT, *constant_rtt(31)])]
+    code = main([*args, "--grid", "rtt_s=0.1,0.3", "--grid", "loss=0,0.2", "--out", str(tmp_path), "--json"])
+    assert code == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert len(rows) == 4 and all(set(r) >= REQUIRED for r in rows)
+    table = pd.read_parquet(tmp_path / "analysis.parquet")
+    assert list(table["rtt_s"]) == [0.1, 0.1, 0.3, 0.3] and list(table["loss"]) == [0.0, 0.2, 0.0, 0.2]
+    # more delay or more loss: more error to the ideal
+    rss = dict(zip(zip(table["rtt_s"], table["loss"], strict=True), table["expected_rss"], strict=True))
+    assert rss[(0.1, 0.0)] < rss[(0.3, 0.0)] < rss[(0.3, 0.2)] and rss[(0.1, 0.0)] < rss[(0.1, 0.2)]
+    for name in ("stability_map.png", "cost_map.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    "args,needs",
+    [
+        ([], "plant.variation = 'none'"),
+        (["--set", "plant.variation=none"], "controller.use_estimator = false"),
+        (["--set", "plant.kind=ur5", *(f"--set={s}" for s in EXACT)], "plant.kind = 'axis'"),
+        ([*(f"--set={s}" for s in EXACT), "--grid", "rtt_s"], "expected KEY=V1,V2"),
+        ([*(f"--set={s}" for s in EXACT), "--grid", "loss=0:0.2:x"], "A:B:N"),
+    ],
+)
+def test_cli_errors_are_one_line(args: list[str], needs: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["analyze", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("npcs analyze: error: ") and needs in err
+    assert "Traceback" not in err
