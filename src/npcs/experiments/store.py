@@ -370,7 +370,9 @@ def _write_trace(path: Path, trace: dict[str, np.ndarray]) -> None:
     import pyarrow.parquet as pq
 
     tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(pa.table({k: pa.array(np.asarray(v)) for k, v in trace.items()}), tmp)
+    # contiguous columns: arrow takes them as they are (a strided view, a column of the
+    # trace's rows, is converted element by element, about a microsecond each)
+    pq.write_table(pa.table({k: pa.array(np.ascontiguousarray(v)) for k, v in trace.items()}), tmp)
     os.replace(tmp, path)
 
 
