@@ -77,13 +77,15 @@ class _Groups:
             np.zeros((loop.n, loop.nb)),
         )
 
-    def second(self, x: FloatArray) -> FloatArray:
-        """E[A X A'] (n x n) over the branches, for a moment ``x`` (nb x nb) of xi."""
+    def second(self, x: FloatArray, z_only: bool = False) -> FloatArray:
+        """E[A X A'] (n x n) over the branches, for a moment ``x`` (nb x nb) of xi
+        (``z_only``: ``x`` is an n x n moment of z alone)."""
         loop = self.loop
         post = loop.post
         out = np.zeros((loop.n, loop.n))
         for _, p, keep, pre in self.items:
-            y = pre @ x @ pre.T
+            pz = pre[:, : loop.n] if z_only else pre
+            y = pz @ x @ pz.T
             out += p * (post @ loop.mix_second(y, keep) @ post.T)
         return out
 
@@ -124,7 +126,7 @@ class _Stein:
     """``X = A X A' + R`` for a stable ``A`` by doubling: the sum of ``A^k R A'^k`` over
     ``k < 2^levels`` (a preconditioner: the solve's accuracy is GMRES's)."""
 
-    def __init__(self, a: FloatArray, levels: int = 11) -> None:
+    def __init__(self, a: FloatArray, levels: int = 9) -> None:
         self.powers = [a]
         for _ in range(levels - 1):
             self.powers.append(self.powers[-1] @ self.powers[-1])
@@ -137,7 +139,7 @@ class _Stein:
 
 
 def stationary_moments(
-    loop: LiftedLoop, modes: NetworkModes, *, tol: float = 1e-10, maxiter: int = 200
+    loop: LiftedLoop, modes: NetworkModes, *, tol: float = 1e-9, maxiter: int = 10
 ) -> Moments:
     """Solve the stationary moment equations above, the noise's and the reference's parts
     apart (each to its own scale), and ``(I - T) S = I`` for the mean-square test: a positive
@@ -186,7 +188,8 @@ def stationary_moments(
     ss = s_noise + s_ref
     probe = np.concatenate([pi[j] * np.eye(n).ravel() for j in range(nm)])
     try:
-        s_probe = solver.solve(probe).sum(axis=0)
+        # only the sign of its smallest eigenvalue matters: a looser tolerance
+        s_probe = solver.solve(probe, tol=max(tol, 1e-6)).sum(axis=0)
         keep = np.r_[0:2, 4:n]
         ms_stable = bool(np.linalg.eigvalsh(s_probe[np.ix_(keep, keep)])[0] > 0.0)
     except ArithmeticError:
@@ -217,13 +220,10 @@ class _Solver:
 
     def _matvec(self, vec: FloatArray) -> FloatArray:
         self.count += 1
-        loop, n, nm = self.loop, self.loop.n, self.modes.n_modes
+        n, nm = self.loop.n, self.modes.n_modes
         p = self.modes.transition
         ss = np.asarray(vec).reshape(nm, n, n)
-        outs = [
-            self.groups[i].second(_augment(loop, ss[i], self.zero_c, 0.0, self.zero_w, self.zero_w))
-            for i in range(nm)
-        ]
+        outs = [self.groups[i].second(ss[i], z_only=True) for i in range(nm)]
         t = np.concatenate([_mix(p, outs, j).ravel() for j in range(nm)])
         return np.asarray(vec).ravel() - t
 
@@ -236,18 +236,19 @@ class _Solver:
         solved = self.stein.solve(total)
         return np.concatenate([(rs[j] + pi[j] * (solved - total)).ravel() for j in range(nm)])
 
-    def solve(self, f: FloatArray) -> FloatArray:
+    def solve(self, f: FloatArray, tol: float | None = None) -> FloatArray:
         n, nm = self.loop.n, self.modes.n_modes
+        tol = self.tol if tol is None else tol
         scale = float(np.linalg.norm(f))
         if scale == 0.0:
             return np.zeros((nm, n, n))
         sol, info = scipy.sparse.linalg.gmres(
-            self.op, f / scale, rtol=self.tol, atol=0.0, restart=60, maxiter=self.maxiter, M=self.pre
+            self.op, f / scale, rtol=tol, atol=0.0, restart=60, maxiter=self.maxiter, M=self.pre
         )
         resid = float(np.linalg.norm(self._matvec(sol) - f / scale))
         self.count -= 1
         self.residual = max(self.residual, resid)
-        if info != 0 or not np.isfinite(resid) or resid > 1e3 * self.tol:
+        if info != 0 or not np.isfinite(resid) or resid > 1e3 * tol:
             raise ArithmeticError(f"the moment equations did not converge (residual {resid:.2g})")
         ss = sol.reshape(nm, n, n) * scale
         return np.asarray(0.5 * (ss + np.transpose(ss, (0, 2, 1))))

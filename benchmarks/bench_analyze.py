@@ -1,0 +1,140 @@
+"""Benchmark: the cost of ``npcs analyze``, as CPU time, and its agreement with simulation.
+
+    python benchmarks/bench_analyze.py [--repeat N] [--jobs J] [--size S] [--no-check]
+
+1. One point: the paper's loop with the predictor and the exact model, a constant 248 ms RTT
+   (31 ticks), Bernoulli loss of 25 % each way (``analyze`` without the boundary scan, which
+   is cached per controller). Process CPU (``time.process_time``, BLAS on one thread).
+   Target: <= 50 ms. The same for Gilbert-Elliott loss and for netem's uniform jitter.
+2. A map of ``--size`` x ``--size`` points (default 20 x 20: mean RTT 50-400 ms x loss 0-30 %)
+   through ``npcs analyze --grid ... --jobs J`` as a whole process: its wall time and the CPU
+   of the process tree. Target: <= 10 s with 2 jobs on 2 cores.
+3. Unless ``--no-check``: predicted RSS against the median of 20 simulated 60 s runs at the
+   targets' points (constant RTT with Bernoulli loss, with Gilbert-Elliott loss, i.i.d.
+   delays), with the ratio (target: within 10 %).
+
+Medians over ``--repeat`` runs, with their range (min - max).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+EXACT = ["plant.variation=none", "controller.use_estimator=false"]
+
+
+def constant_rtt(ticks: int, dt: float = 0.008) -> list[str]:
+    half = 0.5 * ticks * dt - 1e-7
+    return [
+        f"network.{c}.delay.{k}" for c in ("forward", "feedback") for k in ("kind=constant", f"base_s={half}")
+    ]
+
+
+def both(section: str, **kv: object) -> list[str]:
+    return [f"network.{c}.{section}.{k}={v}" for c in ("forward", "feedback") for k, v in kv.items()]
+
+
+POINTS = {
+    "constant 31 ticks, Bernoulli 25 %": [*constant_rtt(31), *both("loss", kind="bernoulli", rate=0.25)],
+    "constant 31 ticks, Gilbert-Elliott 10 %, bursts of 4": [
+        *constant_rtt(31),
+        *both("loss", kind="gilbert", rate=0.1, mean_burst=4),
+    ],
+    "uniform jitter +-20 ms each way (i.i.d.), no loss": both("delay", kind="uniform", jitter_s=0.02),
+    "uniform jitter +-20 ms forward only, Bernoulli 10 %": [
+        "network.forward.delay.kind=uniform",
+        "network.forward.delay.jitter_s=0.02",
+        "network.feedback.delay.kind=constant",
+        *both("loss", kind="bernoulli", rate=0.1),
+    ],
+}
+
+
+def spread(xs: list[float], unit: str = "ms", scale: float = 1e3) -> str:
+    return f"{statistics.median(xs) * scale:.1f} {unit} ({min(xs) * scale:.1f} - {max(xs) * scale:.1f})"
+
+
+def bench_point(sets: list[str], repeat: int) -> list[float]:
+    from npcs import load_config
+    from npcs.analysis import analyze
+
+    cfg = load_config(None, [*EXACT, *sets])
+    analyze(cfg, boundary=False)  # imports, the gain cache
+    out = []
+    for _ in range(repeat):
+        t0 = time.process_time()
+        analyze(cfg, boundary=False)
+        out.append(time.process_time() - t0)
+    return out
+
+
+def bench_map(size: int, jobs: int, repeat: int) -> tuple[list[float], list[float]]:
+    walls, cpus = [], []
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            cmd = [
+                sys.executable, "-m", "npcs", "analyze",
+                *(f"--set={s}" for s in [*EXACT, *constant_rtt(31)]),
+                "--grid", f"rtt_s=0.05:0.4:{size}", "--grid", f"loss=0:0.3:{size}",
+                "--jobs", str(jobs), "--out", tmp,
+            ]  # fmt: skip
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+            walls.append(time.perf_counter() - t0)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpus.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+    return walls, cpus
+
+
+def check(seeds: int) -> None:
+    from npcs import load_config
+    from npcs.analysis import analyze, simulate_check
+
+    print(f"\npredicted RSS against the median of {seeds} simulated 60 s runs (interquartile range)")
+    for name, sets in POINTS.items():
+        cfg = load_config(None, [*EXACT, *sets])
+        r = analyze(cfg, boundary=False)
+        c = simulate_check(cfg, seeds)
+        ratio = r["expected_rss"] / c["simulated_rss_median"]
+        print(
+            f"  {name:55s} predicted {r['expected_rss']:.3e}  simulated {c['simulated_rss_median']:.3e} "
+            f"({c['simulated_rss_p25']:.2e} - {c['simulated_rss_p75']:.2e})  ratio {ratio:.3f}"
+            f"  {'ok' if abs(ratio - 1) <= 0.1 else 'MISSED'}"
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--size", type=int, default=20)
+    ap.add_argument("--no-check", action="store_true")
+    args = ap.parse_args()
+    print("one point, CPU per analysis (median, range)")
+    for name, sets in POINTS.items():
+        cpu = bench_point(sets, args.repeat)
+        target = "  target <= 50 ms: " + ("met" if statistics.median(cpu) <= 0.05 else "MISSED")
+        print(f"  {name:55s} {spread(cpu)}" + (target if name.startswith("constant 31 ticks, B") else ""))
+    walls, cpus = bench_map(args.size, args.jobs, max(1, args.repeat // 3))
+    verdict = "met" if statistics.median(walls) <= 10.0 else "MISSED"
+    print(
+        f"\n{args.size} x {args.size} map, --jobs {args.jobs}: wall {spread(walls, 's', 1.0)}, "
+        f"CPU (tree) {spread(cpus, 's', 1.0)}  target <= 10 s: {verdict}"
+    )
+    if not args.no_check:
+        check(20)
+
+
+if __name__ == "__main__":
+    main()
