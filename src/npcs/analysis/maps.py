@@ -55,7 +55,10 @@ def draw_maps(table: Any, keys: list[str], out: Path) -> None:
     for a, b, s, c in zip(table[keys[0]], table[keys[1]], stable, rss, strict=True):
         grid_s[iy[float(b)], ix[float(a)]] = 1.0 if s else 0.0
         grid_c[iy[float(b)], ix[float(a)]] = np.log10(c) if s and c > 0 else np.nan
-    extent = (xs[0], xs[-1], ys[0], ys[-1]) if len(xs) > 1 and len(ys) > 1 else None
+    extent = None
+    if len(xs) > 1 and len(ys) > 1:  # cells centred on the grid's values
+        hx, hy = 0.5 * (xs[1] - xs[0]), 0.5 * (ys[1] - ys[0])
+        extent = (xs[0] - hx, xs[-1] + hx, ys[0] - hy, ys[-1] + hy)
     for name, data, label, cmap in (
         ("stability_map.png", grid_s, "mean-square stable (1) or not (0)", "RdYlGn"),
         ("cost_map.png", grid_c, "log10 expected RSS [m^2]", "viridis"),

@@ -166,7 +166,13 @@ def rtt_model(cfg: Config, *, tail: float = 5e-4) -> RttModel:
     horizon = int(ticks.max()) + 2
     newest = np.full(horizon, -1, dtype=np.int64)
     ok = ~overtaken
-    np.maximum.at(newest, np.minimum(ticks[ok], horizon - 1), m[ok])
+    # which answers make the round trip: thinned at the channels' long-run loss rates (a fixed
+    # seed: the analysis is deterministic), for the estimate's distribution only
+    through = (1.0 - loss_chain(cfg.network.feedback.loss).rate) * (
+        1.0 - loss_chain(cfg.network.forward.loss).rate
+    )
+    arrived = ok & (np.random.default_rng(12345).random(n) < through)
+    np.maximum.at(newest, np.minimum(ticks[arrived], horizon - 1), m[arrived])
     newest = np.maximum.accumulate(newest)
     start = min(math.ceil(cfg.sim.eval_start_s / dt), n - 1)
     window = np.arange(start, n)
