@@ -251,3 +251,14 @@ def test_cli_errors_are_one_line(args: list[str], needs: str, capsys: pytest.Cap
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("npcs analyze: error: ") and needs in err
     assert "Traceback" not in err
+
+
+def test_the_structured_products_equal_the_dense_ones() -> None:
+    from npcs.analysis.mjls import _Sandwich
+
+    spec = LoopSpec(T, (float(GAIN[0]), float(GAIN[1])), mode="predictor")
+    loop = LiftedLoop(spec, LiftedLoop.needed_length(spec, 12, 12))
+    rng = np.random.default_rng(7)
+    for m in (loop.pre(12)[:, : loop.n], loop.pre(None)[:, : loop.n], loop.post):
+        x = rng.standard_normal((m.shape[1], m.shape[1]))
+        assert np.allclose(_Sandwich(m).apply(x), m @ x @ m.T, rtol=1e-12, atol=1e-12)

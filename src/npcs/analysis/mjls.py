@@ -58,6 +58,36 @@ class Moments:
     ms_stable: bool
 
 
+class _Sandwich:
+    """``M X M'`` for a matrix whose rows are mostly unit rows (the lifted step's identities and
+    shifts): those are copied by index, only the dense rows are multiplied."""
+
+    def __init__(self, m: FloatArray) -> None:
+        nz = m != 0.0
+        count = nz.sum(axis=1)
+        unit = (count == 1) & (np.abs(m).max(axis=1) == 1.0) & (m.max(axis=1) == 1.0)
+        self.rows = m.shape[0]
+        self.unit = np.nonzero(unit)[0]
+        self.unit_col = np.argmax(nz[self.unit], axis=1) if self.unit.size else np.zeros(0, dtype=int)
+        self.dense = np.nonzero(~unit & (count > 0))[0]
+        self.dense_rows = np.ascontiguousarray(m[self.dense])
+        self._uu = np.ix_(self.unit, self.unit)
+        self._cc = np.ix_(self.unit_col, self.unit_col)
+        self._du = np.ix_(self.dense, self.unit)
+        self._ud = np.ix_(self.unit, self.dense)
+        self._dd = np.ix_(self.dense, self.dense)
+
+    def apply(self, x: FloatArray) -> FloatArray:
+        out = np.zeros((self.rows, self.rows))
+        out[self._uu] = x[self._cc]
+        if self.dense.size:
+            dx = self.dense_rows @ x
+            out[self._du] = dx[:, self.unit_col]
+            out[self._ud] = x[self.unit_col] @ self.dense_rows.T
+            out[self._dd] = dx @ self.dense_rows.T
+        return out
+
+
 class _Groups:
     """A mode's branches grouped by RTT estimate (branches with the same estimate share the
     answer and differ only in when it arrives: their ``keep`` vectors average)."""
@@ -72,6 +102,8 @@ class _Groups:
         self.items = [(est, p, keep / p, loop.pre(est)) for est, (p, keep) in acc.items()]
         self.loop = loop
         post = loop.post
+        self.pre_z = [_Sandwich(pre[:, : loop.n]) for _, _, _, pre in self.items]
+        self.post = _Sandwich(post)
         self.mean = sum(
             (p * (post @ loop.mix_mean(keep) @ pre) for _, p, keep, pre in self.items),
             np.zeros((loop.n, loop.nb)),
@@ -81,12 +113,10 @@ class _Groups:
         """E[A X A'] (n x n) over the branches, for a moment ``x`` (nb x nb) of xi
         (``z_only``: ``x`` is an n x n moment of z alone)."""
         loop = self.loop
-        post = loop.post
         out = np.zeros((loop.n, loop.n))
-        for _, p, keep, pre in self.items:
-            pz = pre[:, : loop.n] if z_only else pre
-            y = pz @ x @ pz.T
-            out += p * (post @ loop.mix_second(y, keep) @ post.T)
+        for (_, p, keep, pre), pz in zip(self.items, self.pre_z, strict=True):
+            y = pz.apply(x) if z_only else pre @ x @ pre.T
+            out += p * self.post.apply(loop.mix_second(y, keep))
         return out
 
     def u_second(self, x: FloatArray) -> float:
