@@ -262,3 +262,26 @@ def test_the_structured_products_equal_the_dense_ones() -> None:
     for m in (loop.pre(12)[:, : loop.n], loop.pre(None)[:, : loop.n], loop.post):
         x = rng.standard_normal((m.shape[1], m.shape[1]))
         assert np.allclose(_Sandwich(m).apply(x), m @ x @ m.T, rtol=1e-12, atol=1e-12)
+
+
+def test_interop_zero_delay_run_equals_python_control_and_round_trips() -> None:
+    control = pytest.importorskip("control")
+    from npcs import simulate
+    from npcs.interop import closed_loop_statespace, plant_statespace
+
+    zero = [f"network.{c}.delay.{k}" for c in ("forward", "feedback") for k in ("kind=constant", "base_s=0")]
+    cfg = load_config(None, [*EXACT, "plant.noise_std=[0, 0]", "sim.duration_s=10", *zero])
+    run = simulate(cfg)
+    frame = run.to_pandas()
+    assert frame.index.name == "t" and len(frame) == cfg.n_ticks
+    assert np.array_equal(frame["x1"].to_numpy(), run.trace["x1"])
+    resp = run.to_control()
+    assert np.array_equal(resp.states[0], run.trace["x1"]) and np.array_equal(resp.inputs[0], run.trace["u"])
+    t = frame.index.to_numpy()
+    w, amp = 2 * np.pi * cfg.reference.frequency_hz, cfg.reference.amplitude_m
+    ref = np.vstack([amp * np.sin(w * t), amp * w * np.cos(w * t)])
+    loop = control.forced_response(closed_loop_statespace(cfg), T=t, U=ref, X0=[0.0, 0.0])
+    assert np.max(np.abs(loop.outputs[0] - run.trace["x1"])) < 1e-9
+    assert np.max(np.abs(loop.outputs[2] - run.trace["u"])) < 1e-9
+    plant = plant_statespace(cfg)
+    assert plant.dt == T and np.allclose(plant.A, [[1.0, T], [0.0, 1.0]])
