@@ -39,6 +39,9 @@ FloatArray = NDArray[np.float64]
 MAX_ESTIMATE_GROUPS = 8
 """The controller's RTT estimate is merged into at most this many values (by quantile)."""
 
+MAX_LIFTED_STATES = 404
+"""The largest lifted state analysed (its moments cost about its cube per iteration)."""
+
 BOUNDARY_SCAN_TICKS = 160
 """The constant-RTT boundary is searched up to this many ticks."""
 
@@ -217,7 +220,13 @@ def analyze(cfg: Config, *, boundary: bool = True) -> dict[str, Any]:
     k = np.asarray(spec.gain)
     margin = delay_margin([[0.0, 1.0], [0.0, 0.0]], [0.0, 1.0], k)
     est_max = max(e for e, _ in rtt.estimates(MAX_ESTIMATE_GROUPS))
-    loop = LiftedLoop(spec, LiftedLoop.needed_length(spec, rtt.max_rtt, est_max))
+    length = LiftedLoop.needed_length(spec, rtt.max_rtt, est_max)
+    if 4 + 2 * length > MAX_LIFTED_STATES:
+        raise AnalysisUnsupported(
+            f"round trips up to {rtt.max_rtt} ticks need {4 + 2 * length} lifted states; the analysis "
+            f"handles at most {MAX_LIFTED_STATES} (RTTs up to about {(MAX_LIFTED_STATES - 6) // 2} ticks)"
+        )
+    loop = LiftedLoop(spec, length)
     modes = network_modes(loop, rtt, pt.feedback, pt.forward)
     typical = round(float(np.arange(rtt.rtt_pmf.size) @ rtt.rtt_pmf))
     radius = constant_rtt_radius(spec, typical)
