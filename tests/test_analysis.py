@@ -187,8 +187,18 @@ def test_mean_square_instability_beyond_the_boundary() -> None:
         (["controller.use_predictor=false", *constant_rtt(20), *loss("bernoulli", 0.1)], 0.05),
         # with the predictor only the noise's paths differ: the median of 20 runs within 10 %
         ([*constant_rtt(31), *loss("bernoulli", 0.1)], 0.10),
+        # netem's uniform jitter on the forward channel: independent round trips
+        (
+            [
+                *constant_rtt(31),
+                "network.forward.delay.kind=uniform",
+                "network.forward.delay.base_s=0.125",
+                "network.forward.delay.jitter_s=0.02",
+            ],
+            0.10,
+        ),
     ],
-    ids=["no-predictor", "predictor"],
+    ids=["no-predictor", "predictor", "iid-delay"],
 )
 def test_expected_rss_matches_the_simulated_median(sets: list[str], rel: float) -> None:
     cfg = load_config(None, [*EXACT, *sets])

@@ -125,7 +125,7 @@ def network_modes(loop: LiftedLoop, rtt: RttModel, feedback: LossChain, forward:
     if feedback.loss.size == 1 and forward.loss.size == 1:
         q = fb_lost(0)
         single = [Branch(q, None, ones), *answered(1.0 - q, float(forward.loss[0]))]
-        return NetworkModes(np.ones((1, 1)), np.ones(1), (tuple(single),))
+        return _with_estimates(loop, rtt, NetworkModes(np.ones((1, 1)), np.ones(1), (tuple(single),)))
     # modes (feedback state, forward state, answered?) of the step's packets
     nf, nw = feedback.loss.size, forward.loss.size
     modes = [(f, w, a) for f in range(nf) for w in range(nw) for a in (0, 1)]
@@ -156,6 +156,30 @@ def network_modes(loop: LiftedLoop, rtt: RttModel, feedback: LossChain, forward:
     idx = np.nonzero(alive)[0]
     p = p[np.ix_(idx, idx)]
     p = p / p.sum(axis=1, keepdims=True)
+    return _with_estimates(loop, rtt, NetworkModes(p, _stationary(p), tuple(branches)))
+
+
+def _with_estimates(loop: LiftedLoop, rtt: RttModel, modes: NetworkModes) -> NetworkModes:
+    """The modes times the estimate's chain (each answered branch then has one estimate): the
+    estimate repeats while the packet in use does."""
+    if rtt.estimate_chain is None:
+        return modes
+    values, p_est = rtt.estimate_chain
+    ones = np.ones(loop.L)
+    branches: list[tuple[Branch, ...]] = []
+    for brs in modes.branches:
+        lost = sum(b.probability for b in brs if b.rtt_estimate is None)
+        answered = [b for b in brs if b.rtt_estimate is not None]
+        total = sum(b.probability for b in answered)
+        fw_lost = sum(b.probability for b in answered if b.keep.min() == 1.0) / total if total > 0 else 0.0
+        for e in values:
+            new = [Branch(lost, None, ones)] if lost > 0 else []
+            if total > 0 and fw_lost > 0:
+                new.append(Branch(total * fw_lost, int(e), ones))
+            if total > 0 and fw_lost < 1:
+                new.append(Branch(total * (1.0 - fw_lost), int(e), loop.keep_for(int(e), rtt.rtt_pmf)))
+            branches.append(tuple(new))
+    p = np.asarray(np.kron(modes.transition, p_est), dtype=np.float64)
     return NetworkModes(p, _stationary(p), tuple(branches))
 
 
@@ -206,7 +230,7 @@ def _point(cfg: Config) -> _Point:
     check_supported(cfg)
     return _Point(
         loop_spec(cfg),
-        rtt_model(cfg),
+        rtt_model(cfg, groups=MAX_ESTIMATE_GROUPS),
         loss_chain(cfg.network.feedback.loss),
         loss_chain(cfg.network.forward.loss),
     )

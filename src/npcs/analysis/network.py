@@ -7,8 +7,9 @@
   for constant and for netem's uncorrelated draws; for the sines, which change slowly, an
   approximation).
 * **The controller's RTT estimate** is the round trip of the packet the plant reported in
-  use, so it has its own distribution (fast packets are more often the newest); drawn from the
-  same samples, taken as independent of the current round trip.
+  use, so it has its own distribution (fast packets are more often the newest) and repeats
+  while that packet stays in use: a Markov chain fitted to the same samples, independent of
+  the current round trip.
 * **Overtaken states.** A state packet that arrives after a newer one gets no answer; its
   probability adds to the feedback loss.
 * **Loss.** Each channel is a Markov chain of packet states with a loss probability per
@@ -90,6 +91,10 @@ class RttModel:
     overtaken_chain: LossChain | None = None
     """States overtaken or not as a two-state chain fitted to the samples (an overtaken state
     is mostly followed by the one that overtook it), None when none is."""
+    estimate_chain: tuple[IntArray, FloatArray] | None = None
+    """The estimate's values (merged as :meth:`estimates` merges them) and their transition
+    matrix fitted to the samples (the packet in use changes only when a newer one arrives,
+    so the estimate repeats), None when it is constant."""
 
     @property
     def mean_rtt_ticks(self) -> float:
@@ -140,11 +145,12 @@ def _arrival_ticks(t: FloatArray, dt: float) -> IntArray:
     return np.asarray(k)
 
 
-def rtt_model(cfg: Config, *, tail: float = 5e-4) -> RttModel:
+def rtt_model(cfg: Config, *, tail: float = 5e-4, groups: int = 8) -> RttModel:
     """Sample the config's channels (without loss) over its run, from the evaluation start.
 
     The round trip's upper ``tail`` of probability is folded into the largest kept value, so
-    a heavy tail does not make the lifted state huge.
+    a heavy tail does not make the lifted state huge; the estimate is merged into at most
+    ``groups`` values.
     """
     from ..network.channel import make_channels
 
@@ -186,7 +192,16 @@ def rtt_model(cfg: Config, *, tail: float = 5e-4) -> RttModel:
     pmf = _fold(np.bincount(rtt_w).astype(float), tail)
     epmf = _fold(np.bincount(est).astype(float), tail)
     ot = overtaken[window]
-    return RttModel(pmf, epmf, float(ot.mean()), constant, _two_state(ot))
+    model = RttModel(pmf, epmf, float(ot.mean()), constant, _two_state(ot))
+    values = np.array([v for v, _ in model.estimates(groups)], dtype=np.int64)
+    if values.size < 2:
+        return model
+    index = np.abs(est[:, None] - values[None, :]).argmin(axis=1)
+    counts = np.zeros((values.size, values.size))
+    np.add.at(counts, (index[:-1], index[1:]), 1.0)
+    counts += 1e-9  # no empty row
+    chain = (values, np.asarray(counts / counts.sum(axis=1, keepdims=True)))
+    return RttModel(pmf, epmf, model.overtaken, constant, model.overtaken_chain, chain)
 
 
 def _two_state(flags: NDArray[np.bool_]) -> LossChain | None:
