@@ -244,6 +244,10 @@ class _Solver:
         self.zero_c, self.zero_w = np.zeros((n, 2)), np.zeros((2, 2))
         abar = sum(pi[i] * g.mean[:, :n] for i, g in enumerate(groups))
         self.stein = _Stein(np.asarray(abar))
+        # for a chain of modes: the doubling of sum_k (P' kron L)^k with L(X) = Abar X Abar'
+        self.chain_powers: list[FloatArray] = [np.asarray(modes.transition)]
+        for _ in range(len(self.stein.powers) - 1):
+            self.chain_powers.append(self.chain_powers[-1] @ self.chain_powers[-1])
         size = nm * n * n
         self.op = scipy.sparse.linalg.LinearOperator((size, size), matvec=self._matvec, dtype=float)
         self.pre = scipy.sparse.linalg.LinearOperator((size, size), matvec=self._precondition, dtype=float)
@@ -258,13 +262,16 @@ class _Solver:
         return np.asarray(vec).ravel() - t
 
     def _precondition(self, vec: FloatArray) -> FloatArray:
-        # the mean loop's Stein solve on the modes' total, shared out by pi
+        # the exact inverse of (I - T0), T0(S)_j = sum_i P_ij Abar S_i Abar': the modes' chain
+        # with the mean loop, by doubling (one mode: the Stein solve)
         n, nm = self.loop.n, self.modes.n_modes
-        pi = self.modes.stationary
-        rs = np.asarray(vec).reshape(nm, n, n)
-        total = rs.sum(axis=0)
-        solved = self.stein.solve(total)
-        return np.concatenate([(rs[j] + pi[j] * (solved - total)).ravel() for j in range(nm)])
+        if nm == 1:
+            return np.asarray(self.stein.solve(np.asarray(vec).reshape(n, n)).ravel())
+        y = np.asarray(vec).reshape(nm, n, n).copy()
+        for a, q in zip(self.stein.powers, self.chain_powers, strict=True):
+            z = np.matmul(np.matmul(a, y), a.T)
+            y = y + np.einsum("ij,inm->jnm", q, z)
+        return np.asarray(y.ravel())
 
     def solve(self, f: FloatArray, tol: float | None = None) -> FloatArray:
         n, nm = self.loop.n, self.modes.n_modes
