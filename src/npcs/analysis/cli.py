@@ -32,7 +32,8 @@ def register(sub: Any) -> None:
     p = sub.add_parser(
         "analyze",
         help="exact stability and expected cost under delay and loss (no simulation)",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        description="Stability (delay margin, constant-RTT boundary, mean-square) and expected cost "
+        "and RSS of a config's loop under its delays and losses, without simulating; see docs/analysis.md.",
     )
     add_config_args(p)
     p.add_argument(
