@@ -124,6 +124,7 @@ class LiftedLoop:
         self.k = np.asarray(spec.gain, dtype=float)
         self.rot = spec.rotation()
         self._packets: dict[int, tuple[FloatArray, int]] = {}
+        self._mix_coef: dict[bytes, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = {}
         self._post = self._post_matrix()
         self._rot_pow = [np.eye(2)]
 
@@ -262,15 +263,21 @@ class LiftedLoop:
         ``D_i = 1{i < t}`` (one random threshold t, so P(D_i D_j) = keep[max(i, j)])."""
         L, k = self.L, self.kdim
         a = keep
-        b = a[np.maximum.outer(np.arange(L), np.arange(L))]
+        key = a.tobytes()
+        coef = self._mix_coef.get(key)
+        if coef is None:
+            b = a[np.maximum.outer(np.arange(L), np.arange(L))]
+            ai, aj = a[:, None], a[None, :]
+            coef = (b, ai - b, aj - b, 1.0 - ai - aj + b)
+            self._mix_coef[key] = coef
+        c_rr, c_rp, c_pr, c_pp = coef
         kk = y[:k, :k]
         kro, kpv = y[:k, k : k + L], y[:k, k + L :]
         roro, ropv = y[k : k + L, k : k + L], y[k : k + L, k + L :]
         pvro, pvpv = y[k + L :, k : k + L], y[k + L :, k + L :]
         kr = kro * a[None, :] + kpv * (1.0 - a)[None, :]
         rk = y[k : k + L, :k] * a[:, None] + y[k + L :, :k] * (1.0 - a)[:, None]
-        ai, aj = a[:, None], a[None, :]
-        rr = b * roro + (ai - b) * ropv + (aj - b) * pvro + (1.0 - ai - aj + b) * pvpv
+        rr = c_rr * roro + c_rp * ropv + c_pr * pvro + c_pp * pvpv
         out = np.empty((k + L, k + L))
         out[:k, :k] = kk
         out[:k, k:] = kr
