@@ -178,9 +178,9 @@ def build_report(
     """Draw the figures and write report.md / report.html from ``out_dir/results.parquet``.
 
     ``base`` is the plan's base config; when None it is read from ``base_config.toml`` in
-    ``out_dir`` if there is one, else the defaults. The figures are drawn in processes of
-    their own, ``jobs`` at a time (:mod:`npcs.report.draw`), or with ``isolate=False`` in this
-    one (the same figures). Returns the claims and the figures drawn.
+    ``out_dir`` if there is one, else the defaults. The arm's figures are drawn in processes
+    of their own, beside the others when ``jobs`` >= 2 (:mod:`npcs.report.draw`), or with
+    ``isolate=False`` in this one (the same figures). Returns the claims and the figures drawn.
     """
     out = Path(out_dir)
     if base is None:
@@ -195,7 +195,7 @@ def build_report(
         return read_trace(out / "traces" / f"{rid}.parquet")
 
     if isolate:
-        drawn = draw_figures(out, base, jobs=jobs)
+        drawn = draw_figures(rows, out, load, base, jobs=jobs)
     else:
         drawn = draw_all(
             rows, out, load, margins=margins_of(base), forgetting_factor=base.controller.forgetting_factor

@@ -1,18 +1,14 @@
-"""The report's figures drawn in processes of their own, side by side.
+"""The report's figures, the arm's drawn in processes of their own, beside the others.
 
-Drawing is most of the report's cost, and in the command's own process matplotlib's state and
-the offscreen renderer's buffers (a few hundred MB with a software OpenGL) would stay for the
-rest of the command. So :func:`draw_figures` draws in fresh interpreters that exit when they
-are done (``python -m npcs.report.draw ...``), in two lanes of about equal cost:
-
-* the axis experiments' plots (:func:`~npcs.report.figures.draw_plots`);
-* the arm's 3-D paths and the controllers' figures (:func:`~npcs.report.figures.draw_arm`,
-  :func:`npcs.report.controllers.draw`), then, once that process has exited, the arm's
-  offscreen rendering in a process of its own (the scene solved by the first one).
-
-With one job the lanes run one after the other. The figures are those the same functions
-draw in one process (byte for byte), listed in the same order; the command's process never
-imports matplotlib or MuJoCo.
+The arm's figures are the report's costly part in memory: its offscreen rendering takes a
+few hundred MB with a software OpenGL, held by the process for the rest of its life. So
+:func:`draw_figures` draws the axis experiments' plots and the controllers' figures in the
+command's process while, beside it, a fresh interpreter (``python -m npcs.report.draw part``)
+draws the arm's 3-D paths and solves the scene of its rendering, and once that one has exited
+another (``... render``) renders it; both exit when done. The two lanes cost about the same,
+so on two cores the figures take about half their time in one process. With one job the arm
+comes after the others. The figures are those the same functions draw in one process (byte
+for byte), listed in the same order; the command's process never imports MuJoCo.
 """
 
 from __future__ import annotations
@@ -22,6 +18,7 @@ import os
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,10 +28,7 @@ import numpy as np
 if TYPE_CHECKING:
     from ..config import Config
 
-__all__ = ["PARTS", "DrawError", "draw_figures", "main"]
-
-PARTS = ("plots", "arm", "controllers")
-"""The parts of the figures, in the report's order."""
+__all__ = ["DrawError", "draw_figures", "main"]
 
 _RENDER_ENV = {"LP_NUM_THREADS": "0"}
 """Mesa's software renderer (llvmpipe) draws in the calling thread: the same pixels, and a
@@ -61,52 +55,59 @@ def _child(args: list[str], env_defaults: dict[str, str] | None = None) -> Any:
     )
     if proc.returncode != 0:
         lines = proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"]
-        raise DrawError(f"npcs report: drawing {' and '.join(args[2].split(','))} failed: {lines[-1]}")
+        raise DrawError(f"npcs report: drawing the {args[2]} failed: {lines[-1]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def draw_figures(out: Path, base: Config, *, jobs: int = 2) -> list[str]:
-    """Draw every figure the results in ``out`` allow, in processes of their own, two lanes
-    side by side when ``jobs`` >= 2; the file names drawn, in the report's order."""
-    from ..config import config_to_toml
-
-    with tempfile.TemporaryDirectory(prefix="npcs-report-") as tmp:
-        cfg = Path(tmp) / "base.toml"
-        cfg.write_text(config_to_toml(base), encoding="utf-8")
-
-        def plots() -> dict[str, list[str]]:
-            return dict(_child(["part", str(out), "plots", str(cfg), tmp]))
-
-        def arm_and_controllers() -> dict[str, list[str]]:
-            answer = dict(_child(["part", str(out), "arm,controllers", str(cfg), tmp]))
-            for scene, png, width, height in answer.pop("render", []):
-                _child(["render", str(out), "arm rendering", scene, png, width, height], _RENDER_ENV)
-            return answer
-
-        with ThreadPoolExecutor(max_workers=2 if jobs >= 2 else 1) as pool:
-            lanes = [pool.submit(plots), pool.submit(arm_and_controllers)]
-            drawn = {k: v for lane in lanes for k, v in lane.result().items()}
-    return [name for part in PARTS for name in drawn.get(part, [])]
-
-
-def _draw_parts(out: Path, parts: list[str], base_path: Path, tmp: Path) -> dict[str, Any]:
-    """Draw ``parts`` of the figures; the names each drew, and the renderings left to do."""
-    from ..config import load_config
+def draw_figures(
+    rows: Sequence[dict[str, Any]],
+    out: Path,
+    load_trace: Callable[[str], dict[str, Any]],
+    base: Config,
+    *,
+    jobs: int = 2,
+) -> list[str]:
+    """Draw every figure ``rows`` allow into ``out``: the axis plots and the controllers'
+    figures here, the arm's in processes of their own, side by side when ``jobs`` >= 2; the
+    file names drawn, in the report's order."""
     from ..experiments.claims import margins_of
-    from ..experiments.store import read_table
-    from ..result import read_trace
     from . import controllers, figures
 
-    rows = read_table(out)
+    with tempfile.TemporaryDirectory(prefix="npcs-report-") as tmp:
+
+        def arm() -> list[str]:
+            answer = dict(_child(["part", str(out), "arm", tmp]))
+            for scene, png, width, height in answer.pop("render", []):
+                _child(["render", str(out), "arm rendering", scene, png, width, height], _RENDER_ENV)
+            return list(answer.get("arm", []))
+
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            lane = pool.submit(arm) if jobs >= 2 else None
+            drawn = figures.draw_plots(
+                rows,
+                out,
+                load_trace,
+                margins=margins_of(base),
+                forgetting_factor=base.controller.forgetting_factor,
+            )
+            later = controllers.draw(figures._plt(), rows, out, load_trace)
+            drawn += lane.result() if lane is not None else arm()
+    return drawn + later
+
+
+def _draw_arm(out: Path, tmp: Path) -> dict[str, Any]:
+    """The arm's 3-D paths; the scenes of its renderings, solved, left for a process of their own."""
+    from ..experiments.store import read_table
+    from ..result import read_trace
+    from . import figures
+
+    renders: list[list[str]] = []
 
     def load(rid: str) -> dict[str, Any]:
         return read_trace(out / "traces" / f"{rid}.parquet")
 
-    answer: dict[str, Any] = {}
-    renders: list[list[str]] = []
-
     def later(source: Any, path_png: Path, *, tail_s: float | None = None) -> None:
-        """render_arm's stand-in: solve the scene here, render it in a process of its own."""
+        """render_arm's stand-in (its default size): solve the scene here, render it elsewhere."""
         from .robot import solved_scene
 
         q, path, ref = solved_scene(source, None, tail_s)
@@ -114,21 +115,7 @@ def _draw_parts(out: Path, parts: list[str], base_path: Path, tmp: Path) -> dict
         np.savez(scene, q=q, path=path, ref=ref)
         renders.append([str(scene), str(path_png), "960", "720"])
 
-    for part in parts:
-        if part == "plots":
-            base = load_config(base_path)
-            answer[part] = figures.draw_plots(
-                rows, out, load, margins=margins_of(base), forgetting_factor=base.controller.forgetting_factor
-            )
-        elif part == "arm":
-            answer[part] = figures.draw_arm(rows, out, load, render=later)
-        elif part == "controllers":
-            answer[part] = list(controllers.draw(figures._plt(), rows, out, load))
-        else:
-            raise ValueError(f"no figures part {part!r} (one of {', '.join(PARTS)})")
-    if renders:
-        answer["render"] = renders
-    return answer
+    return {"arm": figures.draw_arm(read_table(out), out, load, render=later), "render": renders}
 
 
 def _render(scene: Path, png: Path, width: int, height: int) -> str:
@@ -142,17 +129,17 @@ def _render(scene: Path, png: Path, width: int, height: int) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``part OUT PARTS CONFIG TMP``: draw parts (comma-separated), print what they drew;
+    """``part OUT arm TMP``: draw the arm's paths, print what it drew and the scenes to render;
     ``render OUT WHAT SCENE PNG WIDTH HEIGHT``: render a solved scene, print the backend."""
     args = sys.argv[1:] if argv is None else argv
     answer: Any
-    if args[:1] == ["part"] and len(args) == 5:
-        answer = _draw_parts(Path(args[1]), args[2].split(","), Path(args[3]), Path(args[4]))
+    if args[:3] == ["part", args[1] if len(args) > 1 else "", "arm"] and len(args) == 4:
+        answer = _draw_arm(Path(args[1]), Path(args[3]))
     elif args[:1] == ["render"] and len(args) == 7:
         answer = _render(Path(args[3]), Path(args[4]), int(args[5]), int(args[6]))
     else:
         print(
-            "usage: python -m npcs.report.draw part OUT PARTS CONFIG TMP | render OUT WHAT SCENE PNG W H",
+            "usage: python -m npcs.report.draw part OUT arm TMP | render OUT WHAT SCENE PNG W H",
             file=sys.stderr,
         )
         return 2
