@@ -76,6 +76,15 @@ def draw_figures(
     with tempfile.TemporaryDirectory(prefix="npcs-report-") as tmp:
 
         def arm() -> list[str]:
+            # the arm's rows and traces handed over as JSON and .npz: the process drawing them
+            # needs neither pyarrow nor pandas
+            keep = [r for r in rows if r["experiment"] == "arm" and r.get("has_trace")]
+            if not keep:
+                return []
+            for r in keep:
+                np.savez(Path(tmp) / f"trace-{r['run_id']}.npz", **load_trace(r["run_id"]))
+            fields = ("experiment", "has_trace", "label", "seed", "run_id")
+            (Path(tmp) / "arm.json").write_text(json.dumps([{k: r[k] for k in fields} for r in keep]))
             answer = dict(_child(["part", str(out), "arm", tmp]))
             for scene, png, width, height in answer.pop("render", []):
                 _child(["render", str(out), "arm rendering", scene, png, width, height], _RENDER_ENV)
@@ -96,15 +105,15 @@ def draw_figures(
 
 
 def _draw_arm(out: Path, tmp: Path) -> dict[str, Any]:
-    """The arm's 3-D paths; the scenes of its renderings, solved, left for a process of their own."""
-    from ..experiments.store import read_table
-    from ..result import read_trace
+    """The arm's 3-D paths from the rows and traces left in ``tmp``; the scenes of its
+    renderings, solved, left for a process of their own."""
     from . import figures
 
     renders: list[list[str]] = []
 
     def load(rid: str) -> dict[str, Any]:
-        return read_trace(out / "traces" / f"{rid}.parquet")
+        with np.load(tmp / f"trace-{rid}.npz") as f:
+            return {k: f[k] for k in f.files}
 
     def later(source: Any, path_png: Path, *, tail_s: float | None = None) -> None:
         """render_arm's stand-in (its default size): solve the scene here, render it elsewhere."""
@@ -115,7 +124,8 @@ def _draw_arm(out: Path, tmp: Path) -> dict[str, Any]:
         np.savez(scene, q=q, path=path, ref=ref)
         renders.append([str(scene), str(path_png), "960", "720"])
 
-    return {"arm": figures.draw_arm(read_table(out), out, load, render=later), "render": renders}
+    rows = json.loads((tmp / "arm.json").read_text())
+    return {"arm": figures.draw_arm(rows, out, load, render=later), "render": renders}
 
 
 def _render(scene: Path, png: Path, width: int, height: int) -> str:
