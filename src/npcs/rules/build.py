@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -126,6 +124,8 @@ def build_inplace(root: Path = HERE) -> None:
                 raise RuntimeError(f"the build left {len(built)} modules, expected one")
             target = root / os.path.basename(built[0])
             tmp = root / f".{target.name}.{os.getpid()}.tmp"
+            import shutil
+
             shutil.copy2(built[0], tmp)
             os.replace(tmp, target)
         mark_built(root, digest)
@@ -134,6 +134,8 @@ def build_inplace(root: Path = HERE) -> None:
 def rebuild_in_subprocess(root: Path = HERE) -> None:
     """Run :func:`build_inplace` in a fresh interpreter; raise RuntimeError with the
     compiler's last line when it fails."""
+    import subprocess  # here, not at the top: every import of npcs.rules reads this file
+
     # run this file by its path: importing the npcs package would load the stale module
     proc = subprocess.run(
         [sys.executable, str(root / "build.py")], cwd=str(root), capture_output=True, text=True
