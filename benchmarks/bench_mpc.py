@@ -18,7 +18,7 @@ t >= 5 s), locally without a network, the RLS estimator (forgetting 0.98) feedin
 3. MPC solve time at H = 100 inside those loops: p50 / p99 / max of the CPU time of the
    thread per solve (update, solve, rollout, checks), and its wall time. Target p99 <= 2 ms.
    Baseline, timed in the same run: the paper's predictor + LQR plan over the same horizon
-   (control.predictor.plan_fast, compiled), per state packet.
+   (npcs.rules.plan, compiled), per state packet.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from npcs.control.tracking import (
     integrator_update_fast,
     servo_law_fast,
 )
-from npcs.plants.axis import make_plants
+from npcs.plants import make_plants
 from npcs.reference import ReferenceTable, SineReference
 
 CONTROLLERS = ("lqr", "servo", "servo+kalman", "mpc", "mpc+kalman")
@@ -150,7 +150,7 @@ def closed_loop(
 
 def _plan_baseline_s(n: int) -> np.ndarray:
     """CPU time of the paper's plan per state packet: predictor + LQR over H = 100 ticks."""
-    from npcs.control.predictor import plan_fast
+    from npcs.rules import plan as plan_fast
 
     ref = ReferenceTable(SineReference(0.1, 0.2), 0.008, 300).table
     y = np.array([[0.01, 0.02, 0.0, 0.0]])
@@ -158,7 +158,7 @@ def _plan_baseline_s(n: int) -> np.ndarray:
     gain = axis_lqr_gain((1.0, 0.5), 0.1)
     planned = np.zeros((1, 100))
     out = np.empty((1, 100))
-    args = (y, theta, gain, 0.008, True, True, True, 0, 31, 0, planned, ref, out)
+    args = (y, theta, gain, 0.008, True, True, True, False, 0, 31, 0, planned, ref, out)
     plan_fast(*args)
     t = np.empty(n)
     for i in range(n):
@@ -247,7 +247,7 @@ def main() -> None:
         print(f"   failed solves (braking sent): {sum(r.mpc_failures for r in mpc_runs)}")
         base = _plan_baseline_s(2000) * 1e3
         print(
-            f"   baseline: predictor + LQR plan over H = 100 (plan_fast) CPU p50 {np.median(base):.4f} ms; "
+            f"   baseline: predictor + LQR plan over H = 100 (npcs.rules.plan) CPU p50 {np.median(base):.4f} ms; "
             f"MPC p50 / baseline p50 = {np.median(cpu) / np.median(base):.0f}"
         )
 
