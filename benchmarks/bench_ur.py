@@ -13,7 +13,7 @@ run (engine, network, controller), and the cost of one arm tick.
 ``--rev REV`` times the sources of git revision ``REV`` the same way, alternating with the
 working tree's run by run, for a before/after on the same load (the revision's ``src/`` is
 extracted to a temporary directory; the compiled rules are taken from this tree when their
-sources are the same, else the revision is refused). Unless ``--speed-only``, it then prints
+sources are the same, else built there, about a minute). Unless ``--speed-only``, it then prints
 the arm's tracking error against its ideal (RSS and max, in 3-D and per axis), the axis
 plant's RSS on the same seed, and the accuracy of the on-site inverse kinematics
 (commanded against realised TCP acceleration, and the orientation hold) along the path.
@@ -115,10 +115,18 @@ def extract_revision(rev: str, into: Path) -> Path:
     rules_build = importlib.util.module_from_spec(spec)  # the rules' build helper: stdlib only
     spec.loader.exec_module(rules_build)
     ours, theirs = ROOT / "src" / "npcs" / "rules", into / "src" / "npcs" / "rules"
-    if rules_build.source_hash(ours) != rules_build.source_hash(theirs):
-        sys.exit(f"bench_ur: the compiled rules of {rev} differ from this tree's; build them there first")
-    for f in [*ours.glob("_rules*.so"), *ours.glob("_rules*.pyd"), ours / rules_build.HASH_FILE]:
-        shutil.copy2(f, theirs / f.name)
+    if rules_build.source_hash(ours) == rules_build.source_hash(theirs):
+        for f in [*ours.glob("_rules*.so"), *ours.glob("_rules*.pyd"), ours / rules_build.HASH_FILE]:
+            shutil.copy2(f, theirs / f.name)
+        return into / "src"
+    print(f"building the compiled rules of {rev} (about a minute; needs Cython)", file=sys.stderr)
+    built = subprocess.run(
+        [sys.executable, str(theirs / "build.py")], cwd=theirs, capture_output=True, text=True
+    )
+    if built.returncode != 0:
+        sys.exit(
+            f"bench_ur: building the rules of {rev} failed: {(built.stderr.strip().splitlines() or ['?'])[-1]}"
+        )
     return into / "src"
 
 
