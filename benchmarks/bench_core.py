@@ -109,6 +109,7 @@ def compile_c(workdir: Path) -> Path:
 def engine_kernel_cpu() -> float:
     """CPU of the compiled loop alone (the default run's chunks), tables made beforehand."""
     from npcs import load_config
+    from npcs.control.unit import ideal_law
     from npcs.network.wire import control_packet_size, state_packet_size
     from npcs.plants.axis import AxisTables
     from npcs.reference import make_reference
@@ -122,7 +123,7 @@ def engine_kernel_cpu() -> float:
     eng = AxisEngine(
         parts.unit, parts.comp, parts.forward, parts.feedback, parts.metrics, parts.reference,
         time_step=cfg.sim.time_step_s, accel_limit=cfg.plant.accel_limit_mps2, divergence=cfg.sim.divergence_m,
-        ideal_gain=np.asarray(parts.unit.gain), state_size=state_packet_size(1),
+        ideal=ideal_law(cfg, parts.reference, 1), state_size=state_packet_size(1),
         control_size=control_packet_size(1, cfg.controller.delay_margin),
     )  # fmt: skip
     rows = np.empty((n, parts.metrics.ncols))

@@ -6,16 +6,16 @@
 # state's tick, place the window around the predicted arrival tick inside the horizon, run the
 # predictor and the law over it from the inputs already sent (or hand the same to the MPC
 # planner), refuse a non-finite plan, and remember what was sent. The time each answered state
-# takes (CPU time of the calling thread: the cost, whatever else the machine runs) is kept in
-# a histogram.
+# takes (wall time of the monotonic clock, a vDSO call of a few ns: a CPU-time clock is a
+# system call, about 1 us, which would double the compiled loop's cost) is kept in a histogram.
 
 cdef enum:
     COMPUTE_BINS = 3000  # 1 % wide, from 10 ns: up to 1e-8 e^30 s
 
 
-cdef inline double thread_cpu_s() noexcept nogil:
+cdef inline double monotonic_s() noexcept nogil:
     cdef timespec ts
-    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts)
+    clock_gettime(CLOCK_MONOTONIC, &ts)
     return ts.tv_sec + 1e-9 * ts.tv_nsec
 
 cdef enum:
@@ -541,7 +541,7 @@ cdef bint ctrl_on_state(
     cdef double* planned
     cdef bint finite = True
     cdef int width = c.width
-    cdef double t0 = thread_cpu_s()
+    cdef double t0 = monotonic_s()
     cdef double[:, ::1] state = samples
     # 1. RTT: the plant reports the newest packet it holds and the tick it arrived
     ctrl_rtt(c, ans, arr)
@@ -606,5 +606,5 @@ cdef bint ctrl_on_state(
     c.a = a
     c.s = s
     c.packets_sent += 1
-    record_compute(c, thread_cpu_s() - t0)
+    record_compute(c, monotonic_s() - t0)
     return True
