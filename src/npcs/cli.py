@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from .clikit import Parser, add_config_args, ensure_out_dir, load_args_config, print_summary
+from .clikit import Parser, add_config_args, ensure_out_dir, load_args_config, positive_int, print_summary
 from .errors import UsageError
 
 # the command line uses no pydantic plugins: skip their entry-point scan (a library user's
@@ -28,16 +28,6 @@ for _blas in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_blas, "1")
 
 __all__ = ["main", "UsageError", "ensure_out_dir"]
-
-
-def _positive_int(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -79,7 +69,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="write config, metrics and the per-tick trace here")
     p.add_argument(
         "--trace-every",
-        type=_positive_int,
+        type=positive_int,
         default=1,
         metavar="N",
         help="write one tick in N of the trace (default 1)",

@@ -13,7 +13,15 @@ from typing import Any, NoReturn
 
 from .errors import UsageError
 
-__all__ = ["Parser", "add_config_args", "load_args_config", "ensure_out_dir", "count_words", "print_summary"]
+__all__ = [
+    "Parser",
+    "add_config_args",
+    "load_args_config",
+    "ensure_out_dir",
+    "count_words",
+    "positive_int",
+    "print_summary",
+]
 
 
 class Parser(argparse.ArgumentParser):
@@ -21,6 +29,17 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: a whole number >= 1 (seeds, jobs, repeats)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:

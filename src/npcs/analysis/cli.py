@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..clikit import add_config_args, ensure_out_dir, load_args_config
+from ..clikit import add_config_args, ensure_out_dir, load_args_config, positive_int
 from ..errors import UsageError
 
 __all__ = ["register", "parse_grid", "expand_key"]
@@ -47,19 +47,13 @@ def register(sub: Any) -> None:
     p.add_argument("--json", action="store_true", help="print JSON (an object; a list for a grid)")
     p.add_argument("--out", type=Path, help="write analysis.json, or for a grid the table and maps, here")
     p.add_argument("--check", action="store_true", help="simulate the same config(s) and compare the RSS")
-    p.add_argument("--seeds", type=_positive, default=20, metavar="N", help="seeds for --check (default 20)")
-    p.add_argument("--jobs", type=_positive, default=1, metavar="N", help="processes for a grid or --check")
+    p.add_argument(
+        "--seeds", type=positive_int, default=20, metavar="N", help="seeds for --check (default 20)"
+    )
+    p.add_argument(
+        "--jobs", type=positive_int, default=1, metavar="N", help="processes for a grid or --check"
+    )
     p.set_defaults(func=cmd_analyze)
-
-
-def _positive(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
 
 
 def parse_grid(specs: list[str]) -> list[tuple[str, list[str]]]:

@@ -16,25 +16,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..clikit import add_config_args, ensure_out_dir
+from ..clikit import add_config_args, ensure_out_dir, positive_int
 from ..config import ConfigError, load_config, parse_override
 
 __all__ = ["register"]
 
 
-def _jobs(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number of jobs, got {value!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"jobs must be >= 1, got {n}")
-    return n
-
-
 def _add_exec_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--jobs", type=_jobs, default=min(2, os.cpu_count() or 1), help="parallel workers (default: 2)"
+        "--jobs", type=positive_int, default=min(2, os.cpu_count() or 1), help="parallel workers (default: 2)"
     )
     p.add_argument(
         "--backend", choices=("loky", "dask"), default="loky", help="local processes (loky) or Dask"
@@ -354,7 +344,7 @@ def register(sub: Any) -> None:
     add_config_args(p)
     p.add_argument("--quick", action="store_true", help="fewer seeds and points (< 2 min on 2 cores)")
     p.add_argument("--out", type=Path, default=Path("results"), help="results directory (default: ./results)")
-    p.add_argument("--seeds", type=_jobs, help="seeds per point (default: 3 quick, 20 full)")
+    p.add_argument("--seeds", type=positive_int, help="seeds per point (default: 3 quick, 20 full)")
     p.add_argument("--no-arm", action="store_true", help="leave out the UR5 arm runs")
     p.add_argument(
         "--realtime",
@@ -373,7 +363,7 @@ def register(sub: Any) -> None:
         metavar="KEY=V1,V2,...",
         help="a swept key (repeatable: the product is run)",
     )
-    p.add_argument("--seeds", type=_jobs, default=3, help="seeds per grid point (default: 3)")
+    p.add_argument("--seeds", type=positive_int, default=3, help="seeds per grid point (default: 3)")
     p.add_argument("--out", type=Path, default=Path("results/sweep"), help="results directory")
     _add_exec_args(p)
     p.set_defaults(func=cmd_sweep)
