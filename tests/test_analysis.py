@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from npcs import load_config
-from npcs.analysis import analyze, boundary_rtt_ticks, constant_rtt_radius, delay_margin, simulate_check
+from npcs.analysis import analyze, boundary_rtt_ticks, constant_rtt_radius, simulate_check
 from npcs.analysis.core import _point, network_modes
 from npcs.analysis.lifted import Branch, LiftedLoop, LoopSpec
 from npcs.analysis.mjls import stationary_moments
 from npcs.cli import main
-from npcs.control.lqr import axis_lqr_gain
+from npcs.control.lqr import axis_delay_margin, axis_lqr_gain
 
 T = 0.008
 GAIN = axis_lqr_gain((1.0, 0.5), 0.1)
@@ -80,7 +80,9 @@ def test_delay_margin_equals_python_control(q: tuple[float, float], r: float, da
     a = np.array([[0.0, 1.0], [0.0, damping]])
     b = np.array([[0.0], [1.0]])
     _, pm, _, wcp = control.margin(control.ss(a, b, k.reshape(1, 2), 0.0))
-    assert delay_margin(a, b, k).delay_s == pytest.approx(np.deg2rad(pm) / wcp, abs=1e-6)
+    got = axis_delay_margin(k, (1.0, damping, 0.0))
+    assert got.delay_s == pytest.approx(np.deg2rad(pm) / wcp, abs=1e-6)
+    assert got.crossover_rad_s == pytest.approx(wcp, rel=1e-9)
 
 
 def _monte_carlo(loop: LiftedLoop, modes, rtt_pmf: np.ndarray, chains: int, steps: int, seed: int) -> float:

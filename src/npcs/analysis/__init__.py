@@ -6,7 +6,8 @@ tick of it as a matrix on a lifted state (plant, error to the ideal, the control
 and the compensator's register); :mod:`.mjls` takes the stationary second moments over the
 network's randomness (independent draws or the Gilbert-Elliott chains, a Markov jump linear
 system); :mod:`.network` reads the RTT distribution and the loss chains from a config;
-:mod:`.margin` gives the continuous loop's delay margin; :func:`analyze` puts them together
+:func:`npcs.control.lqr.axis_delay_margin` gives the continuous loop's delay margin;
+:func:`analyze` puts them together
 (``npcs analyze``, docs/analysis.md).
 """
 
@@ -16,16 +17,14 @@ from typing import Any
 
 __all__ = [
     "AnalysisUnsupported",
-    "DelayMargin",
     "analyze",
     "boundary_rtt_ticks",
     "check_supported",
     "constant_rtt_radius",
-    "delay_margin",
     "simulate_check",
 ]
 
-_WHERE = {"DelayMargin": "margin", "delay_margin": "margin"}
+_WHERE: dict[str, str] = {}
 
 
 def __getattr__(name: str) -> Any:

@@ -19,8 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..config import Config, ConfigError
+from ..control.lqr import axis_delay_margin
 from .lifted import Branch, LiftedLoop, LoopSpec
-from .margin import delay_margin
 from .mjls import NetworkModes, stationary_moments
 from .network import LossChain, RttModel, combine, loss_chain, rtt_model
 
@@ -242,7 +242,7 @@ def analyze(cfg: Config, *, boundary: bool = True) -> dict[str, Any]:
     pt = _point(cfg)
     spec, rtt = pt.spec, pt.rtt
     k = np.asarray(spec.gain)
-    margin = delay_margin([[0.0, 1.0], [0.0, 0.0]], [0.0, 1.0], k)
+    margin = axis_delay_margin(k)
     est_max = max(e for e, _ in rtt.estimates(MAX_ESTIMATE_GROUPS))
     length = LiftedLoop.needed_length(spec, rtt.max_rtt, est_max)
     if 4 + 2 * length > MAX_LIFTED_STATES:

@@ -18,6 +18,8 @@ __all__ = [
     "DiscreteLQR",
     "axis_discrete_lqr",
     "axis_lqr_gain",
+    "DelayMargin",
+    "axis_delay_margin",
     "delay_margin_s",
     "discrete_lqr",
     "dlqr",
@@ -159,16 +161,24 @@ def _remember(name: str, value: tuple[float, ...]) -> None:
     _disk().update(data)
 
 
-def delay_margin_s(gain: ArrayLike, theta: tuple[float, float, float] = (1.0, 0.0, 0.0)) -> float:
-    """Largest round-trip delay the plain loop ``u(t) = -K x(t - tau)`` of one axis tolerates:
-    phase margin over crossover frequency of ``L(s) = theta1 (K2 s + K1) / (s (s - theta2))``.
+@dataclass(frozen=True)
+class DelayMargin:
+    """Delay margin [s], phase margin [rad] and gain crossover frequency [rad/s]."""
+
+    delay_s: float
+    phase_rad: float
+    crossover_rad_s: float
+
+
+def axis_delay_margin(gain: ArrayLike, theta: tuple[float, float, float] = (1.0, 0.0, 0.0)) -> DelayMargin:
+    """The continuous loop ``u(t) = -K x(t - tau)`` of one axis, ``x1' = x2``,
+    ``x2' = theta1 u + theta2 x2``: its loop gain broken at the input is
+    ``L(s) = theta1 (K2 s + K1) / (s (s - theta2))``, which crosses ``|L(j w)| = 1`` once; the
+    delay margin is the phase margin over that crossover frequency.
 
     This is the loop without the predictor (continuous time; the sampled loop's boundary is
     about half a sample shorter, see :mod:`npcs.analysis`); the bias theta3 does not enter.
-
-    Returns
-    -------
-    float  [s]
+    Tested against python-control's ``margin``.
     """
     k1, k2 = (float(v) for v in np.ravel(gain))
     t1, t2 = float(theta[0]), float(theta[1])
@@ -178,7 +188,13 @@ def delay_margin_s(gain: ArrayLike, theta: tuple[float, float, float] = (1.0, 0.
     wc = float(np.sqrt(w2))
     # phase margin = pi + arg L(j wc) = pi/2 + atan2(k2 wc, k1) - atan2(wc, -t2)
     phase_margin = 0.5 * np.pi + float(np.arctan2(k2 * wc, k1)) - float(np.arctan2(wc, -t2))
-    return phase_margin / wc
+    return DelayMargin(phase_margin / wc, phase_margin, wc)
+
+
+def delay_margin_s(gain: ArrayLike, theta: tuple[float, float, float] = (1.0, 0.0, 0.0)) -> float:
+    """Largest round-trip delay [s] the plain loop ``u(t) = -K x(t - tau)`` of one axis
+    tolerates (:func:`axis_delay_margin`'s ``delay_s``)."""
+    return axis_delay_margin(gain, theta).delay_s
 
 
 def frozen_delay_margin_s(gain: ArrayLike, theta: ArrayLike) -> float:
