@@ -20,6 +20,7 @@ __all__ = [
     "ensure_out_dir",
     "count_words",
     "positive_int",
+    "split_values",
     "print_summary",
 ]
 
@@ -40,6 +41,21 @@ def positive_int(text: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
     return n
+
+
+def split_values(raw: str, *, keep_empty: bool = False) -> list[str]:
+    """A grid's values: split on commas outside brackets, so ``[0,0],[1e-3,1e-2]`` gives two values."""
+    out, depth, cur = [], 0, ""
+    for ch in raw:
+        if ch == "," and depth == 0:
+            out.append(cur)
+            cur = ""
+            continue
+        depth += ch in "[{"
+        depth -= ch in "]}"
+        cur += ch
+    out.append(cur)
+    return [p.strip() for p in out if keep_empty or p.strip()]
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..clikit import add_config_args, ensure_out_dir, load_args_config, positive_int
+from ..clikit import add_config_args, ensure_out_dir, load_args_config, positive_int, split_values
 from ..errors import UsageError
 
 __all__ = ["register", "parse_grid", "expand_key"]
@@ -77,7 +77,7 @@ def parse_grid(specs: list[str]) -> list[tuple[str, list[str]]]:
             vals = [lo + (hi - lo) * i / (count - 1) if count > 1 else lo for i in range(count)]
             out.append((key, [repr(v) for v in vals]))
         else:
-            vals_t = [v.strip() for v in rest.split(",")]
+            vals_t = split_values(rest, keep_empty=True)
             if any(not v for v in vals_t):
                 raise UsageError(f"--grid {spec!r}: an empty value")
             out.append((key, vals_t))

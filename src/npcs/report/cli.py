@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..clikit import add_config_args, ensure_out_dir, positive_int
+from ..clikit import add_config_args, ensure_out_dir, positive_int, split_values
 from ..config import ConfigError, load_config, parse_override
 
 __all__ = ["register"]
@@ -236,28 +236,13 @@ def _parse_grid(items: list[str]) -> list[tuple[str, list[Any]]]:
             raise ConfigError(f"--grid {item!r}: expected KEY=V1,V2,...")
         key, raw = item.split("=", 1)
         values = []
-        for part in _split_values(raw):
+        for part in split_values(raw):
             _, v = parse_override(f"{key}={part}")
             values.append(v)
         if not values:
             raise ConfigError(f"--grid {item!r}: no values")
         grid.append((key.strip(), values))
     return grid
-
-
-def _split_values(raw: str) -> list[str]:
-    """Split on commas outside brackets, so ``[0,0],[1e-3,1e-2]`` gives two values."""
-    out, depth, cur = [], 0, ""
-    for ch in raw:
-        if ch == "," and depth == 0:
-            out.append(cur)
-            cur = ""
-            continue
-        depth += ch in "[{"
-        depth -= ch in "]}"
-        cur += ch
-    out.append(cur)
-    return [p.strip() for p in out if p.strip()]
 
 
 def _value_text(v: Any) -> str:
