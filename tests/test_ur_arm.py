@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 import math
 
-import mujoco
 import numpy as np
 import pytest
+
+mujoco = pytest.importorskip("mujoco", reason="the UR arm needs MuJoCo (the [robot] extra)")
 
 from npcs.cli import main
 from npcs.config import Config, ConfigError, load_config

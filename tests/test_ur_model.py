@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 
-import mujoco
 import numpy as np
 import pytest
+
+mujoco = pytest.importorskip("mujoco", reason="the UR arm needs MuJoCo (the [robot] extra)")
 
 from npcs.plants.ur5_model import (
     DH_A,

@@ -7,9 +7,10 @@ import math
 import typing
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import pytest
+
+mujoco = pytest.importorskip("mujoco", reason="the UR arm needs MuJoCo (the [robot] extra)")
 
 from npcs.config import ConfigError, URModelName, load_config
 from npcs.plants.ur5_model import (

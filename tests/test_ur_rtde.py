@@ -11,6 +11,8 @@ import sys
 import numpy as np
 import pytest
 
+mujoco = pytest.importorskip("mujoco", reason="the UR arm needs MuJoCo (the [robot] extra)")
+
 from npcs.config import Config, ConfigError, load_config
 from npcs.plants import make_plants, rtde
 from npcs.plants.rtde import (

@@ -80,6 +80,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     if args.seeds is not None:
         scale = dataclasses.replace(scale, seeds=args.seeds, arm_seeds=min(scale.arm_seeds, args.seeds))
     base_cfg = load_config(args.config, args.overrides)  # validates the base before anything runs
+    out: Path = args.out
+    ensure_out_dir(out)  # before any notice: a bad --out is the one line the user sees
     import importlib.util
 
     arm = importlib.util.find_spec("mujoco") is not None and not args.no_arm
@@ -97,8 +99,6 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         rt_specs = realtime_plan(
             RT_QUICK if args.quick else RT_FULL, config_path=args.config, overrides=args.overrides
         )
-    out: Path = args.out
-    ensure_out_dir(out)
     form = "quick" if args.quick else "full"
     describe = f"npcs reproduce ({form}, {scale.seeds} seeds" + (", real time)" if rt_specs else ")")
     store = _open_store(out, args, "reproduce", [*specs, *rt_specs], describe)
