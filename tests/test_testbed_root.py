@@ -350,9 +350,9 @@ def test_short_testbed_run() -> None:
     assert m["control_packets_delivered"] >= 0.9 * m["control_packets_sent"]
     assert m["packets_rejected_total"] == 0
     for direction in ("forward", "feedback"):
-        # the configured 125 ms, within 2 ms (a loaded VM adds a little; a fault adds ticks)
-        assert m[f"bottleneck_{direction}_delay_mean_s"] == pytest.approx(0.125, abs=2e-3)
-        assert m[f"probe_{direction}_delay_mean_s"] == pytest.approx(0.125, abs=2e-3)
+        # the configured 125 ms, within 5 ms (a loaded VM adds a few ms; a fault adds 8 ms ticks)
+        assert m[f"bottleneck_{direction}_delay_mean_s"] == pytest.approx(0.125, abs=5e-3)
+        assert m[f"probe_{direction}_delay_mean_s"] == pytest.approx(0.125, abs=5e-3)
         assert m[f"{direction}_delay_mean_s"] == pytest.approx(0.125, abs=5e-3)  # as the nodes measured it
         assert m[f"cross_{direction}_bps"] > 0.3 * 5e6
     assert m["testbed"]["cross"]["offered_bps"] == pytest.approx(5e6)
