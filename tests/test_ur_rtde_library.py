@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+mujoco = pytest.importorskip("mujoco", reason="the UR arm needs MuJoCo (the [robot] extra)")
+
 from npcs.config import load_config
 from npcs.plants import rtde as adapter_module
 from npcs.plants.ur_controller import (
@@ -36,7 +38,7 @@ from npcs.plants.ur_controller import (
 rtde_control = pytest.importorskip("rtde_control", reason="ur_rtde is not installed (pip install 'npcs[ur]')")
 rtde_receive = pytest.importorskip("rtde_receive", reason="ur_rtde is not installed (pip install 'npcs[ur]')")
 
-from npcs.plants.ur_controller import ControllerProcess  # noqa: E402
+from npcs.plants.ur_controller import ControllerProcess
 
 HOST = "127.0.0.1"
 """The address of the end-to-end run, as a user would give it."""
