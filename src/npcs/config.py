@@ -274,19 +274,99 @@ class URConfig(_Model):
         return self
 
 
+Matrix = tuple[tuple[FiniteFloat, ...], ...]
+
+LTI_MAX_DIM = 6
+"""Largest state, input and output dimension of an ``lti`` plant (each is a row of a packet)."""
+
+
+def _matrix_shape(name: str, m: Matrix) -> tuple[int, int]:
+    if not m or not m[0]:
+        raise _KeyError(name, "must be a non-empty matrix (a list of rows)")
+    cols = {len(row) for row in m}
+    if len(cols) != 1:
+        raise _KeyError(name, f"rows of different lengths {sorted(cols)}")
+    return len(m), len(m[0])
+
+
+class LtiConfig(_Model):
+    """A linear plant ``x' = A x + B u``, ``y = C x`` (``plant.kind = "lti"``), continuous time,
+    stepped exactly with the input held over each tick (zero-order hold)."""
+
+    a: Matrix = ((0.0, 1.0), (0.0, 0.0))
+    """A (n x n); the default is the double integrator."""
+    b: Matrix = ((0.0,), (1.0,))
+    """B (n x m)."""
+    c: Matrix | None = None
+    """C (p x n) of full column rank (the controller takes the state as C's least-squares
+    inverse of the measurement); None: the identity, the whole state measured."""
+    initial_state: tuple[FiniteFloat, ...] | None = None
+    """x(0) (n values); None: zero."""
+
+    @model_validator(mode="after")
+    def _shapes(self) -> LtiConfig:
+        n, n2 = _matrix_shape("a", self.a)
+        if n != n2:
+            raise _KeyError("a", f"must be square (got {n} x {n2})")
+        nb, m = _matrix_shape("b", self.b)
+        if nb != n:
+            raise _KeyError("b", f"must have n = {n} rows like a (got {nb})")
+        p = n
+        if self.c is not None:
+            p, nc = _matrix_shape("c", self.c)
+            if nc != n:
+                raise _KeyError("c", f"must have n = {n} columns like a (got {nc})")
+            import numpy as np
+
+            if np.linalg.matrix_rank(np.array(self.c, dtype=float)) < n:
+                raise _KeyError(
+                    "c", "must have full column rank (the state is reconstructed from the outputs)"
+                )
+        for what, dim in (("states", n), ("inputs", m), ("outputs", p)):
+            if dim > LTI_MAX_DIM:
+                raise ValueError(f"at most {LTI_MAX_DIM} {what} (got {dim})")
+        if self.initial_state is not None and len(self.initial_state) != n:
+            raise _KeyError("initial_state", f"must have n = {n} values (got {len(self.initial_state)})")
+        return self
+
+    @property
+    def n_states(self) -> int:
+        return len(self.a)
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.b[0])
+
+    @property
+    def n_outputs(self) -> int:
+        return len(self.a) if self.c is None else len(self.c)
+
+
 class PlantConfig(_Model):
-    kind: Literal["axis", "ur5", "ur5_rtde"] = "axis"
+    kind: Literal["axis", "ur5", "ur5_rtde", "lti"] = "axis"
     """'axis': the paper's one-axis plant; 'ur5': a UR5 in MuJoCo, driven in x, y, z;
-    'ur5_rtde': a real UR through ur_rtde (see docs/ur_robot.md)."""
-    noise_std: tuple[NonNegFloat, NonNegFloat] = (1e-3, 1e-3)
+    'ur5_rtde': a real UR through ur_rtde (see docs/ur_robot.md); 'lti': any linear plant
+    (plant.lti; docs/analysis.md)."""
+    noise_std: tuple[NonNegFloat, ...] = (1e-3, 1e-3)
     """Std of the Gaussian sensor noise on position [m] and velocity [m/s], independent per tick
-    and output (DESIGN.md: one distribution, 1 mm and 1 mm/s)."""
+    and output (DESIGN.md: one distribution, 1 mm and 1 mm/s); an lti plant: one value per
+    output."""
     variation: Literal["none", "paper"] = "paper"
     accel_limit_mps2: PositiveFloat = 5.0
-    """Commands beyond this magnitude are clamped (and counted) at the plant."""
+    """Commands beyond this magnitude are clamped (and counted) at the plant (an lti plant:
+    each input's bound)."""
     initial_state: tuple[FiniteFloat, FiniteFloat] = (0.0, 0.0)
     """Axis plant only; the arm starts at rest at the reference's start point."""
     ur: URConfig = URConfig()
+    lti: LtiConfig = LtiConfig()
+
+    @model_validator(mode="after")
+    def _noise_per_output(self) -> PlantConfig:
+        want = self.lti.n_outputs if self.kind == "lti" else 2
+        if len(self.noise_std) != want:
+            what = "one per output of plant.lti" if self.kind == "lti" else "position and velocity"
+            raise _KeyError("noise_std", f"needs {want} values ({what}), got {len(self.noise_std)}")
+        return self
 
 
 class ReferenceConfig(_Model):
@@ -395,8 +475,12 @@ class ControllerConfig(_Model):
     """1: the paper's regression on one-tick velocity differences. n > 1 (beyond the paper):
     regress over n ticks, which removes the sensor noise's bias and most of its variance; with
     n = 25 and forgetting_factor = 0.98 the base scenario's RSS falls about a hundredfold."""
-    q: tuple[NonNegFloat, NonNegFloat] = (1.0, 0.5)
-    r: PositiveFloat = 0.1
+    q: tuple[NonNegFloat, ...] | Matrix = (1.0, 0.5)
+    """Continuous LQR state weights: the axis's (q1, q2) on position and velocity; an lti
+    plant's n values (diagonal) or n x n."""
+    r: PositiveFloat | tuple[PositiveFloat, ...] | Matrix = 0.1
+    """Continuous LQR input weight: a number for the axis and the arm; an lti plant's m values
+    (diagonal) or m x m."""
     initial_rtt_s: NonNegFloat = 0.0
     """RTT assumed before the first measurement arrives."""
     rtt_smoothing: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 1.0
@@ -410,6 +494,21 @@ class ControllerConfig(_Model):
         if self.delay_margin > self.horizon:
             raise ValueError(f"delay_margin ({self.delay_margin}) must not exceed horizon ({self.horizon})")
         return self
+
+    @property
+    def axis_q(self) -> tuple[float, float]:
+        """(q1, q2) of an axis (the config checks their shape for every plant but lti)."""
+        q = self.q
+        if len(q) != 2 or not isinstance(q[0], float | int) or not isinstance(q[1], float | int):
+            raise ConfigError(f"controller.q: an axis needs two numbers (q1, q2), got {list(q)}")
+        return float(q[0]), float(q[1])
+
+    @property
+    def axis_r(self) -> float:
+        """r of an axis (a number)."""
+        if not isinstance(self.r, float | int):
+            raise ConfigError(f"controller.r: an axis needs one number, got {self.r}")
+        return float(self.r)
 
 
 class CompensatorConfig(_Model):
@@ -659,6 +758,12 @@ class Config(_Model):
         """On an arm, the reference's centre and amplitude default to the model's (in front of
         it, inside its workspace)."""
         plant = data.get("plant") if isinstance(data, dict) else None
+        if isinstance(plant, dict) and plant.get("kind") == "lti":
+            # the lti plant has no estimator: off unless asked for (then the check says why)
+            ctl = data.get("controller", {})
+            if isinstance(ctl, dict) and "use_estimator" not in ctl:
+                return {**data, "controller": {**ctl, "use_estimator": False}}
+            return data
         if not isinstance(plant, dict) or plant.get("kind") not in ("ur5", "ur5_rtde"):
             return data
         ur = plant.get("ur")
@@ -685,6 +790,37 @@ class Config(_Model):
         if plant is not None and plant.kind == "axis" and v.kind == "circle":
             raise ValueError("kind 'circle' needs a 3-D plant (plant.kind 'ur5' or 'ur5_rtde')")
         return v
+
+    @model_validator(mode="after")
+    def _controller_fits_plant(self) -> Config:
+        ctl = self.controller
+        if self.plant.kind != "lti":
+            if len(ctl.q) != 2 or not all(isinstance(v, float | int) for v in ctl.q):
+                raise _KeyError(
+                    "controller.q",
+                    f"needs two numbers (position, velocity) for plant.kind {self.plant.kind!r}",
+                )
+            if not isinstance(ctl.r, float | int):
+                raise _KeyError("controller.r", f"needs one number for plant.kind {self.plant.kind!r}")
+            return self
+        import numpy as np
+
+        from .lti import check_weights, steady_state
+
+        lti = self.plant.lti
+        check_weights(lti, ctl.q, ctl.r)
+        c = np.eye(lti.n_states) if lti.c is None else np.array(lti.c, dtype=float)
+        steady_state(np.array(lti.a, dtype=float), np.array(lti.b, dtype=float), c)
+        bad = []
+        if ctl.kind != "lqr" or ctl.tracking != "paper" or ctl.state_filter != "none":
+            bad.append("controller.kind = 'lqr', tracking = 'paper', state_filter = 'none'")
+        if ctl.use_estimator:
+            bad.append("controller.use_estimator = false (the lti plant's model is known; no estimator)")
+        if self.reference.kind == "circle":
+            bad.append("reference.kind = 'sine' (on the first output)")
+        if bad:
+            raise ValueError("plant.kind 'lti' needs " + "; ".join(bad))
+        return self
 
     @property
     def n_ticks(self) -> int:

@@ -107,7 +107,7 @@ def closed_loop_statespace(cfg: Config) -> Any:
 
     t1, t2 = _axis(cfg)
     phi, gamma = linear_model(np.array([t1, t2, 0.0]), cfg.sim.time_step_s)
-    k = axis_lqr_gain(cfg.controller.q, cfg.controller.r).reshape(1, 2)
+    k = axis_lqr_gain(cfg.controller.axis_q, cfg.controller.axis_r).reshape(1, 2)
     g = gamma.reshape(2, 1)
     c = np.vstack([np.eye(2), -k])
     d = np.vstack([np.zeros((2, 2)), k])

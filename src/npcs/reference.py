@@ -41,12 +41,14 @@ class Reference:
 
 class SineReference(Reference):
     """``r(t) = A sin(2 pi f t)`` with velocity ``A 2 pi f cos(2 pi f t)`` and acceleration
-    ``-A (2 pi f)^2 sin(2 pi f t)`` on one axis."""
+    ``-A (2 pi f)^2 sin(2 pi f t)`` on one axis (or on several, row ``i`` scaled by
+    ``scale[i]``: an lti plant's outputs, :mod:`npcs.lti`)."""
 
-    def __init__(self, amplitude_m: float, frequency_hz: float) -> None:
+    def __init__(self, amplitude_m: float, frequency_hz: float, scale: ArrayLike = (1.0,)) -> None:
         self.amplitude = float(amplitude_m)
         self.omega = 2.0 * np.pi * float(frequency_hz)
-        self.n_axes = 1
+        self.scale = np.asarray(scale, dtype=float).ravel()
+        self.n_axes = int(self.scale.size)
 
     def at(self, t: ArrayLike) -> FloatArray:
         t = np.asarray(t, dtype=float)
@@ -55,7 +57,9 @@ class SineReference(Reference):
         out[0, :, 0] = self.amplitude * s
         out[0, :, 1] = self.amplitude * self.omega * np.cos(self.omega * t)
         out[0, :, 2] = -self.amplitude * self.omega * self.omega * s
-        return out
+        if self.n_axes == 1 and self.scale[0] == 1.0:
+            return out
+        return np.ascontiguousarray(self.scale[:, None, None] * out)
 
 
 def plane_basis(normal: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -171,6 +175,13 @@ def make_reference(cfg: Config) -> Reference:
     rc = cfg.reference
     if cfg.plant.kind == "axis":
         return SineReference(rc.amplitude_m, rc.frequency_hz)
+    if cfg.plant.kind == "lti":
+        from .lti import LtiModel
+
+        model = LtiModel.from_config(cfg.plant.lti, cfg.sim.time_step_s)
+        scale = np.zeros(model.rows)
+        scale[: model.p] = model.output_ref
+        return SineReference(rc.amplitude_m, rc.frequency_hz, scale)
     circle = CircleReference(rc.centre_m, rc.normal, rc.amplitude_m, rc.frequency_hz)
     if rc.kind == "sine":
         return LineSineReference(rc.centre_m, circle.e1, rc.amplitude_m, rc.frequency_hz)

@@ -1,7 +1,7 @@
 """``analyze(cfg)``: stability and expected cost of a config's loop, without simulating it.
 
 What it needs, and checks first (:func:`check_supported`): the axis plant with constant
-parameters (``plant.variation = "none"``), the paper's LQR law (``controller.kind = "lqr"``,
+parameters (``plant.variation = "none"``) or an lti plant (any linear plant), the paper's LQR law (``controller.kind = "lqr"``,
 ``tracking = "paper"``, no state filter), the model exact (``use_estimator = false``: the
 predictor then knows the plant), every state answered (``answer_every = 1``), no braking
 timeout, no link rate or queue, the sine reference. The acceleration clamp is left out (a
@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..config import Config, ConfigError
-from ..control.lqr import axis_delay_margin
+from ..control.lqr import DelayMargin, axis_delay_margin
 from .lifted import Branch, LiftedLoop, LoopSpec
 from .mjls import NetworkModes, stationary_moments
 from .network import LossChain, RttModel, combine, loss_chain, rtt_model
@@ -54,9 +54,9 @@ def check_supported(cfg: Config) -> None:
     """Raise :class:`AnalysisUnsupported` naming every setting the analysis needs changed."""
     need: list[str] = []
     ctl = cfg.controller
-    if cfg.plant.kind != "axis":
-        need.append(f"plant.kind = 'axis' (not {cfg.plant.kind!r}: the arm is not linear)")
-    if cfg.plant.variation != "none":
+    if cfg.plant.kind not in ("axis", "lti"):
+        need.append(f"plant.kind = 'axis' or 'lti' (not {cfg.plant.kind!r}: the arm is not linear)")
+    if cfg.plant.kind == "axis" and cfg.plant.variation != "none":
         need.append("plant.variation = 'none' (constant parameters)")
     if ctl.kind != "lqr" or ctl.tracking != "paper" or ctl.state_filter != "none":
         need.append("controller.kind = 'lqr', tracking = 'paper', state_filter = 'none'")
@@ -82,23 +82,53 @@ def check_supported(cfg: Config) -> None:
 
 
 def loop_spec(cfg: Config) -> LoopSpec:
-    from ..control.lqr import axis_lqr_gain
-
     ctl = cfg.controller
-    gain = axis_lqr_gain(ctl.q, ctl.r)
     mode: Literal["predictor", "paper", "delayed_lqr"] = (
         "predictor" if ctl.use_predictor else ctl.without_predictor
     )
+    plant: dict[str, Any] = {}
+    if cfg.plant.kind == "lti":
+        from ..control.lti import LtiDesign
+
+        lti = cfg.plant.lti
+        gain = tuple(float(v) for v in np.ravel(LtiDesign.from_config(cfg).gain))
+        plant = {"plant_a": lti.a, "plant_b": lti.b, "plant_c": lti.c}
+    else:
+        from ..control.lqr import axis_lqr_gain
+
+        gain = tuple(float(v) for v in axis_lqr_gain(ctl.axis_q, ctl.axis_r))
     return LoopSpec(
         dt=cfg.sim.time_step_s,
-        gain=(float(gain[0]), float(gain[1])),
+        gain=gain,
         mode=mode,
         use_old_control=ctl.use_old_control,
         horizon=ctl.horizon,
         width=ctl.delay_margin,
-        noise_std=(float(cfg.plant.noise_std[0]), float(cfg.plant.noise_std[1])),
+        noise_std=tuple(float(v) for v in cfg.plant.noise_std),
         amplitude=cfg.reference.amplitude_m,
         frequency_hz=cfg.reference.frequency_hz,
+        **plant,
+    )
+
+
+def delay_margin(cfg: Config, spec: LoopSpec) -> DelayMargin | None:
+    """The continuous loop's delay margin (None: several inputs, or none needed)."""
+    if spec.plant_a is None:
+        return axis_delay_margin(np.asarray(spec.gain))
+    from ..control.lti import LtiDesign, lti_delay_margin
+
+    return lti_delay_margin(LtiDesign.from_config(cfg))
+
+
+def weights(cfg: Config, spec: LoopSpec) -> tuple[FloatArray, FloatArray]:
+    """The cost's Q (n x n) and R (m x m)."""
+    from ..lti import weight_matrix
+
+    mx = spec.matrices()
+    ctl = cfg.controller
+    return (
+        weight_matrix(ctl.q, mx.nx, "controller.q", definite=False),
+        weight_matrix(ctl.r, mx.nu, "controller.r", definite=True),
     )
 
 
@@ -241,23 +271,25 @@ def analyze(cfg: Config, *, boundary: bool = True) -> dict[str, Any]:
     t0 = time.process_time()
     pt = _point(cfg)
     spec, rtt = pt.spec, pt.rtt
-    k = np.asarray(spec.gain)
-    margin = axis_delay_margin(k)
+    margin = delay_margin(cfg, spec)
     est_max = max(e for e, _ in rtt.estimates(MAX_ESTIMATE_GROUPS))
     length = LiftedLoop.needed_length(spec, rtt.max_rtt, est_max)
-    if 4 + 2 * length > MAX_LIFTED_STATES:
+    size = LiftedLoop.size(spec, length)
+    if size > MAX_LIFTED_STATES:
+        mx = spec.matrices()
+        most = (MAX_LIFTED_STATES - 2 * mx.nx) // (2 * mx.nu) - 1
         raise AnalysisUnsupported(
-            f"round trips up to {rtt.max_rtt} ticks need {4 + 2 * length} lifted states; the analysis "
-            f"handles at most {MAX_LIFTED_STATES} (RTTs up to about {(MAX_LIFTED_STATES - 6) // 2} ticks)"
+            f"round trips up to {rtt.max_rtt} ticks need {size} lifted states; the analysis "
+            f"handles at most {MAX_LIFTED_STATES} (RTTs up to about {most} ticks for this plant)"
         )
     loop = LiftedLoop(spec, length)
     modes = network_modes(loop, rtt, pt.feedback, pt.forward)
     typical = round(float(np.arange(rtt.rtt_pmf.size) @ rtt.rtt_pmf))
     radius = constant_rtt_radius(spec, typical)
     out: dict[str, Any] = {
-        "delay_margin_s": margin.delay_s,
-        "phase_margin_deg": math.degrees(margin.phase_rad),
-        "crossover_rad_s": margin.crossover_rad_s,
+        "delay_margin_s": None if margin is None else margin.delay_s,
+        "phase_margin_deg": None if margin is None else math.degrees(margin.phase_rad),
+        "crossover_rad_s": None if margin is None else margin.crossover_rad_s,
         "boundary_rtt_ticks": boundary_rtt_ticks(spec) if boundary else None,
         "boundary_scan_ticks": BOUNDARY_SCAN_TICKS if boundary else None,
         "rtt_ticks": typical,
@@ -276,15 +308,17 @@ def analyze(cfg: Config, *, boundary: bool = True) -> dict[str, Any]:
     if mom is None or not mom.ms_stable:
         out.update(ms_stable=False, expected_cost=math.inf, expected_rss=math.inf, solver_iterations=None)
     else:
-        q = np.diag(cfg.controller.q)
-        d = np.array([[1.0, 0.0], [0.0, spec.omega]])
-        sxx, cx = mom.s[:2, :2], mom.c[:2]
+        q, r = weights(cfg, spec)
+        mx, nx = loop.mx, loop.nx
+        d = mx.ref_state  # the state's reference, x_ref = d w
+        sxx, cx = mom.s[:nx, :nx], mom.c[:nx]
         track = sxx - cx @ d.T - d @ cx.T + d @ spec.reference_moment() @ d.T
-        cost = float(np.trace(q @ track) + cfg.controller.r * mom.u2)
+        cost = float(np.trace(q @ track) + np.trace(r @ mom.uu))
+        see = mom.s[nx : 2 * nx, nx : 2 * nx]
         out.update(
             ms_stable=True,
             expected_cost=cost,
-            expected_rss=float(mom.s[2, 2]),
+            expected_rss=float(np.trace(mx.rss_weight @ see)),
             solver_iterations=mom.iterations,
         )
     out["method"] = _method(spec, rtt, pt)

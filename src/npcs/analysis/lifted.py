@@ -1,11 +1,13 @@
-"""The networked loop of one axis as a lifted linear system, one plant tick per step.
+"""The networked loop of a linear plant as a lifted linear system, one plant tick per step.
 
 With constant parameters, the exact model, no clamp and no estimator, every rule of the loop
 (``docs/design.md``) is linear in the plant's state, the sensor noise and the reference; only
 *which* packets arrive, and when, is random. At the start of step ``m`` (plant tick ``m``) the
 lifted state is::
 
-    z = [ x (2) | e (2) | V[0 .. L-1] | R[0 .. L-1] ]        e = x_ideal - x
+    z = [ x (nx) | e (nx) | V[0 .. L-1] | R[0 .. L-1] ]        e = x_ideal - x
+
+(the axis: nx = 2 and one input; an lti plant: its n states and m inputs per register tick).
 
 ``V[i]`` is the controller's timeline: the input it believes the plant holds at tick ``m + i``
 (each packet's values from its predicted arrival on, the last value held past the newest
@@ -19,17 +21,19 @@ held). One step, with the state packet of tick ``m``:
 2. if the answer reaches the plant, after ``d`` ticks, it overrides ``R`` from ``max(d, s)``
    on (``s`` the window's start; an early packet leaves the ticks before ``s`` to the packet
    it replaced);
-3. the plant applies ``R[0]``; the ideal loop applies ``-K (x_ideal + n - r)`` (kept as the
-   error ``e`` to it, so the RSS is a diagonal entry, not a difference); both registers move
-   one tick (the last entry held).
+3. the plant applies ``R[0]``; the ideal loop applies the law to ``x_ideal`` and the noise
+   (kept as the error ``e`` to it, so the RSS is a quadratic form of a moment, not a
+   difference); both registers move one tick (the last entry held).
 
-Each of these is a matrix on ``xi = [z | n (2) | w (2)]``, where the reference is the output
-of a rotation ``w' = Rot w`` (``r = (w1, omega w2)``). The step's matrices are built here;
+Each of these is a matrix on ``xi = [z | n (ny) | w (2)]``, where the reference is the output
+of a rotation ``w' = Rot w`` (the axis: ``r = (w1, omega w2)``; an lti plant: ``r = w1`` on
+its first output). The step's matrices are built here;
 :mod:`npcs.analysis.mjls` takes their expectations over the network's randomness.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -37,26 +41,37 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["LoopSpec", "LiftedLoop", "Branch"]
+__all__ = ["LoopSpec", "LoopMatrices", "LiftedLoop", "Branch"]
 
 FloatArray = NDArray[np.float64]
 
 Mode = Literal["predictor", "paper", "delayed_lqr"]
 
 
+Matrix = tuple[tuple[float, ...], ...]
+
+
 @dataclass(frozen=True)
 class LoopSpec:
-    """The loop's constants: plant, law, controller mode, window, noise and reference."""
+    """The loop's constants: plant, law, controller mode, window, noise and reference.
+
+    The plant is the double integrator with ``gain = (k1, k2)`` unless ``plant_a`` is given:
+    then it is the lti plant ``(plant_a, plant_b, plant_c)`` (:mod:`npcs.lti`) with ``gain``
+    its K (m x n) row by row. Every field is a number or a tuple, so a spec is a cache key.
+    """
 
     dt: float
-    gain: tuple[float, float]
+    gain: tuple[float, ...]
     mode: Mode = "predictor"
     use_old_control: bool = True
     horizon: int = 100
     width: int = 16
-    noise_std: tuple[float, float] = (1e-3, 1e-3)
+    noise_std: tuple[float, ...] = (1e-3, 1e-3)
     amplitude: float = 0.1
     frequency_hz: float = 0.2
+    plant_a: Matrix | None = None
+    plant_b: Matrix | None = None
+    plant_c: Matrix | None = None
 
     @property
     def omega(self) -> float:
@@ -73,10 +88,14 @@ class LoopSpec:
     def window_start(self, rtt_estimate: int) -> int:
         return max(self.arrival_offset(rtt_estimate) - self.half, 0)
 
+    def matrices(self) -> LoopMatrices:
+        """The plant's sampled model and the law in matrix form."""
+        return _matrices(self)
+
     def plant(self) -> tuple[FloatArray, FloatArray]:
-        """Exact ZOH model of the double integrator: Phi (2, 2), Gamma (2,)."""
-        t = self.dt
-        return np.array([[1.0, t], [0.0, 1.0]]), np.array([0.5 * t * t, t])
+        """Exact ZOH model: Phi (n, n), Gamma (n, m)."""
+        mx = self.matrices()
+        return mx.phi, mx.gamma
 
     def rotation(self) -> FloatArray:
         """``w' = Rot w`` with ``w = A (sin wt, cos wt)``."""
@@ -89,6 +108,62 @@ class LoopSpec:
 
     def noise_moment(self) -> FloatArray:
         return np.diag(np.square(np.asarray(self.noise_std, dtype=float)))
+
+
+@dataclass(frozen=True)
+class LoopMatrices:
+    """The loop in matrix form: ``x+ = phi x + gamma u``; the controller's state from the
+    measurement ``x_hat = x + noise_map n``; the law ``u = -K (x_hat - ref_state w_j) +
+    ref_input w_j`` with ``w_j`` the reference's rotation state ``j`` ticks ahead; the RSS
+    ``e' rss_weight e`` of the error ``e`` to the ideal."""
+
+    phi: FloatArray
+    gamma: FloatArray
+    k: FloatArray
+    noise_map: FloatArray
+    ref_state: FloatArray
+    ref_input: FloatArray
+    rss_weight: FloatArray
+
+    @property
+    def nx(self) -> int:
+        return int(self.phi.shape[0])
+
+    @property
+    def nu(self) -> int:
+        return int(self.gamma.shape[1])
+
+    @property
+    def ny(self) -> int:
+        return int(self.noise_map.shape[1])
+
+
+@functools.lru_cache(maxsize=64)
+def _matrices(spec: LoopSpec) -> LoopMatrices:
+    sine = np.array([[1.0, 0.0]])  # r = w1
+    if spec.plant_a is None:
+        t = spec.dt
+        return LoopMatrices(
+            phi=np.array([[1.0, t], [0.0, 1.0]]),
+            gamma=np.array([[0.5 * t * t], [t]]),
+            k=np.asarray(spec.gain, dtype=float).reshape(1, 2),
+            noise_map=np.eye(2),
+            ref_state=np.array([[1.0, 0.0], [0.0, spec.omega]]),  # (r, r')
+            ref_input=np.zeros((1, 2)),
+            rss_weight=np.diag([1.0, 0.0]),
+        )
+    from ..lti import LtiModel
+
+    mdl = LtiModel.build(spec.plant_a, spec.plant_b, spec.plant_c, spec.dt)
+    return LoopMatrices(
+        phi=mdl.phi,
+        gamma=mdl.gamma,
+        k=np.asarray(spec.gain, dtype=float).reshape(mdl.m, mdl.n),
+        noise_map=mdl.c_pinv,
+        ref_state=mdl.state_ref[:, None] @ sine,
+        ref_input=mdl.input_ref[:, None] @ sine,
+        rss_weight=mdl.c.T @ mdl.c,
+    )
 
 
 @dataclass(frozen=True)
@@ -107,22 +182,29 @@ class LiftedLoop:
     """Matrices of the lifted loop for registers of ``length`` ticks.
 
     ``length`` must exceed every RTT the step sees and cover every window
-    (:meth:`needed_length`).
+    (:meth:`needed_length`). With ``nx`` states, ``nu`` inputs and ``ny`` measured values,
+    ``z = [x (nx) | e (nx) | V (L nu) | R (L nu)]`` (registers tick by tick, each tick's
+    inputs together) and ``xi = [z | n (ny) | w (2)]``.
     """
 
     def __init__(self, spec: LoopSpec, length: int) -> None:
         self.spec = spec
         self.L = int(length)
+        mx = spec.matrices()
+        self.mx = mx
+        nx, nu, ny = mx.nx, mx.nu, mx.ny
+        self.nx, self.nu, self.ny = nx, nu, ny
         L = self.L
-        self.n = 4 + 2 * L
-        self.nb = self.n + 4
+        self.n = 2 * nx + 2 * L * nu
+        self.nb = self.n + ny + 2
         # indices in z (and in xi, whose first n entries are z)
-        self.ix, self.ixi = 0, 2
-        self.iv, self.ir = 4, 4 + L
-        self.inoise, self.iw = self.n, self.n + 2
-        self.phi, self.gamma = spec.plant()
-        self.k = np.asarray(spec.gain, dtype=float)
+        self.ix, self.ixi = 0, nx
+        self.iv, self.ir = 2 * nx, 2 * nx + L * nu
+        self.inoise, self.iw = self.n, self.n + ny
+        self.phi, self.gamma = mx.phi, mx.gamma
+        self.k = mx.k
         self.rot = spec.rotation()
+        self.tick_of = np.arange(L * nu) // nu
         self._packets: dict[int, tuple[FloatArray, int]] = {}
         self._mix_coef: dict[bytes, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = {}
         self._post = self._post_matrix()
@@ -133,63 +215,68 @@ class LiftedLoop:
         cover = spec.window_start(max_estimate) + spec.width
         return max(int(max_rtt) + 1, cover + 1, spec.arrival_offset(max_estimate) + 1, 2)
 
-    # ------------------------------------------------------------------ linear forms on xi
-    def _unit(self, i: int) -> FloatArray:
-        e = np.zeros(self.nb)
-        e[i] = 1.0
-        return e
+    @staticmethod
+    def size(spec: LoopSpec, length: int) -> int:
+        """The lifted state's size for registers of ``length`` ticks."""
+        mx = spec.matrices()
+        return 2 * mx.nx + 2 * int(length) * mx.nu
 
-    def _ref(self, j: int) -> FloatArray:
-        """Rows (2, nb): the reference (position, velocity) at tick m + j."""
+    @property
+    def networked_index(self) -> NDArray[np.intp]:
+        """The entries of z without the error to the ideal: x and the registers."""
+        return np.r_[0 : self.nx, 2 * self.nx : self.n]
+
+    # ------------------------------------------------------------------ linear forms on xi
+    def _w_pow(self, j: int) -> FloatArray:
         while len(self._rot_pow) <= j:
             self._rot_pow.append(self.rot @ self._rot_pow[-1])
-        p = self._rot_pow[j]
-        out = np.zeros((2, self.nb))
-        out[0, self.iw : self.iw + 2] = p[0]
-        out[1, self.iw : self.iw + 2] = self.spec.omega * p[1]
-        return out
+        return self._rot_pow[j]
 
     def _law(self, xhat: FloatArray, j: int) -> FloatArray:
-        return np.asarray(-(self.k @ (xhat - self._ref(j))))
+        """Rows (nu, nb): ``-K (x_hat - ref_state w_j) + ref_input w_j``."""
+        mx = self.mx
+        out = -(self.k @ xhat)
+        out[:, self.iw : self.iw + 2] += (self.k @ mx.ref_state + mx.ref_input) @ self._w_pow(j)
+        return np.asarray(out)
+
+    def _old(self, j: int) -> FloatArray:
+        """Rows (nu, nb): the timeline's inputs for tick m + j."""
+        return np.eye(self.nu, self.nb, self.iv + j * self.nu)
 
     def packet(self, rtt_estimate: int) -> tuple[FloatArray, int]:
-        """The answer to the state of tick m as values by tick (L, nb): row i is what the
+        """The answer to the state of tick m as values by tick (L, nu, nb): row i is what the
         compensator applies at m + i once it holds this packet (rows before the window's
         start are unused), and the predicted arrival offset ``a``."""
         got = self._packets.get(rtt_estimate)
         if got is not None:
             return got
-        spec, L = self.spec, self.L
+        spec, L, nx, nu = self.spec, self.L, self.nx, self.nu
         a = spec.arrival_offset(rtt_estimate)
         s = spec.window_start(rtt_estimate)
         end = s + spec.width
-        y = np.zeros((2, self.nb))
-        y[0, self.ix] = y[0, self.inoise] = 1.0
-        y[1, self.ix + 1] = y[1, self.inoise + 1] = 1.0
-        vals = np.zeros((spec.width, self.nb))
-
-        def old(j: int) -> FloatArray:
-            return self._unit(self.iv + j)
-
+        y = np.zeros((nx, self.nb))
+        y[:, self.ix : self.ix + nx] = np.eye(nx)
+        y[:, self.inoise : self.inoise + self.ny] = self.mx.noise_map
+        vals = np.zeros((spec.width, nu, self.nb))
         if spec.mode == "predictor":
             xhat = y.copy()
             closed_from = a if spec.use_old_control else 0
             for j in range(end):
-                u = old(j) if j < closed_from else self._law(xhat, j)
+                u = self._old(j) if j < closed_from else self._law(xhat, j)
                 if j >= s:
                     vals[j - s] = u
-                xhat = self.phi @ xhat + np.outer(self.gamma, u)
+                xhat = self.phi @ xhat + self.gamma @ u
         elif spec.mode == "paper":
             for j in range(s, a):
-                vals[j - s] = old(j) if spec.use_old_control else self._law(y, j)
+                vals[j - s] = self._old(j) if spec.use_old_control else self._law(y, j)
             xhat = y.copy()
             for j in range(a, end):
                 u = self._law(xhat, j)
                 vals[j - s] = u
-                xhat = self.phi @ xhat + np.outer(self.gamma, u)
+                xhat = self.phi @ xhat + self.gamma @ u
         else:  # delayed_lqr
             vals[:] = self._law(y, 0)
-        rows = np.zeros((L, self.nb))
+        rows: FloatArray = np.zeros((L, nu, self.nb))
         for i in range(s, L):
             rows[i] = vals[min(i - s, spec.width - 1)]
         self._packets[rtt_estimate] = (rows, a)
@@ -197,61 +284,72 @@ class LiftedLoop:
 
     # ------------------------------------------------------------------ the step
     # The step runs through an intermediate vector zeta = [keep | Ro | PV] where keep =
-    # [x, e, V_new, n, w] (k = 8 + L entries), Ro the register before the answer and PV
-    # the answer's values; the register after is Rm_i = D_i Ro_i + (1 - D_i) PV_i with D_i the
-    # (random) "keeps" indicator. pre() maps xi to zeta; post() maps [keep | Rm] to z'.
+    # [x, e, V_new, n, w] (k = 2 nx + L nu + ny + 2 entries), Ro the register before the
+    # answer and PV the answer's values; the register after is Rm_i = D_i Ro_i + (1 - D_i) PV_i
+    # with D_i the (random) "keeps" indicator of tick i. pre() maps xi to zeta; post() maps
+    # [keep | Rm] to z'.
     @property
     def kdim(self) -> int:
-        return 8 + self.L
+        return 2 * self.nx + self.L * self.nu + self.ny + 2
 
     def pre(self, rtt_estimate: int | None) -> FloatArray:
-        L, k = self.L, self.kdim
-        out = np.zeros((k + 2 * L, self.nb))
-        out[0:4, 0:4] = np.eye(4)
-        v = np.eye(L, self.nb, self.iv)
+        L, k, nx, nu = self.L, self.kdim, self.nx, self.nu
+        lu = L * nu
+        out = np.zeros((k + 2 * lu, self.nb))
+        out[0 : 2 * nx, 0 : 2 * nx] = np.eye(2 * nx)
+        v = np.eye(lu, self.nb, self.iv)
         if rtt_estimate is not None:
             rows, a = self.packet(rtt_estimate)
-            v[a:] = rows[a:]
-            out[k + L :] = rows
-        out[4 : 4 + L] = v
-        out[4 + L : 8 + L, self.n : self.n + 4] = np.eye(4)
-        out[k : k + L] = np.eye(L, self.nb, self.ir)
+            flat = rows.reshape(lu, self.nb)
+            v[a * nu :] = flat[a * nu :]
+            out[k + lu :] = flat
+        out[2 * nx : 2 * nx + lu] = v
+        out[2 * nx + lu : k, self.n : self.nb] = np.eye(self.ny + 2)
+        out[k : k + lu] = np.eye(lu, self.nb, self.ir)
         return out
 
     def _post_matrix(self) -> FloatArray:
-        L, k = self.L, self.kdim
-        out = np.zeros((self.n, k + L))
+        L, k, nx, nu, ny = self.L, self.kdim, self.nx, self.nu, self.ny
+        lu = L * nu
+        mx = self.mx
+        out = np.zeros((self.n, k + lu))
         phi, gam, kk = self.phi, self.gamma, self.k
         # plant: x' = Phi x + Gamma Rm[0]
-        out[0:2, 0:2] = phi
-        out[0:2, k] = gam
-        # the error to the ideal, e = x_i - x, whose loop applies -K (x_i + n - r0):
-        # e' = (Phi - Gamma K) e - Gamma K (x + n - r0) - Gamma Rm[0]
-        gk = np.outer(gam, kk)
-        out[2:4, 2:4] = phi - gk
-        out[2:4, 0:2] = -gk
-        out[2:4, k] = -gam
-        iv0, in0, iw0 = 4, 4 + L, 6 + L
-        out[2:4, in0 : in0 + 2] = -gk
-        ref0 = np.array([[1.0, 0.0], [0.0, self.spec.omega]])
-        out[2:4, iw0 : iw0 + 2] = gk @ ref0
-        shift = np.eye(L, L, 1)
-        shift[L - 1, L - 1] = 1.0
-        out[4 : 4 + L, iv0 : iv0 + L] = shift
-        out[4 + L :, k : k + L] = shift
+        out[0:nx, 0:nx] = phi
+        out[0:nx, k : k + nu] = gam
+        # the error to the ideal, e = x_i - x, whose loop applies -K (x_i + N n) + F w with
+        # F = K ref_state + ref_input:
+        # e' = (Phi - Gamma K) e - Gamma K (x + N n) + Gamma F w - Gamma Rm[0]
+        gk = gam @ kk
+        ex = slice(nx, 2 * nx)
+        out[ex, nx : 2 * nx] = phi - gk
+        out[ex, 0:nx] = -gk
+        out[ex, k : k + nu] = -gam
+        iv0, in0, iw0 = 2 * nx, 2 * nx + lu, 2 * nx + lu + ny
+        out[ex, in0 : in0 + ny] = -gk @ mx.noise_map
+        out[ex, iw0 : iw0 + 2] = gam @ (kk @ mx.ref_state + mx.ref_input)
+        one = np.eye(L, L, 1)
+        one[L - 1, L - 1] = 1.0
+        shift = np.kron(one, np.eye(nu))
+        out[iv0 : iv0 + lu, iv0 : iv0 + lu] = shift
+        out[iv0 + lu :, k : k + lu] = shift
         return out
 
     @property
     def post(self) -> FloatArray:
         return self._post
 
+    def _per_input(self, keep: FloatArray) -> FloatArray:
+        return np.asarray(keep[self.tick_of])
+
     def mix_mean(self, keep: FloatArray) -> FloatArray:
-        """E[Mix] ((k + L) x (k + 2L)): zeta -> [keep | Rm] in mean."""
-        L, k = self.L, self.kdim
-        m = np.zeros((k + L, k + 2 * L))
+        """E[Mix] ((k + L nu) x (k + 2 L nu)): zeta -> [keep | Rm] in mean."""
+        lu, k = self.L * self.nu, self.kdim
+        a = self._per_input(keep)
+        m = np.zeros((k + lu, k + 2 * lu))
         m[:k, :k] = np.eye(k)
-        m[k:, k : k + L] = np.diag(keep)
-        m[k:, k + L :] = np.diag(1.0 - keep)
+        m[k:, k : k + lu] = np.diag(a)
+        m[k:, k + lu :] = np.diag(1.0 - a)
         return m
 
     def step_matrix(self, branch: Branch) -> FloatArray:
@@ -260,25 +358,26 @@ class LiftedLoop:
 
     def mix_second(self, y: FloatArray, keep: FloatArray) -> FloatArray:
         """E[Mix Y Mix'] for the second moment ``y`` of zeta, with independent-of-Y indicators
-        ``D_i = 1{i < t}`` (one random threshold t, so P(D_i D_j) = keep[max(i, j)])."""
-        L, k = self.L, self.kdim
-        a = keep
-        key = a.tobytes()
+        ``D_i = 1{i < t}`` (one random threshold t, so P(D_i D_j) = keep[max(i, j)] over the
+        ticks of the two entries)."""
+        lu, k = self.L * self.nu, self.kdim
+        a = self._per_input(keep)
+        key = keep.tobytes()
         coef = self._mix_coef.get(key)
         if coef is None:
-            b = a[np.maximum.outer(np.arange(L), np.arange(L))]
+            b = keep[np.maximum.outer(self.tick_of, self.tick_of)]
             ai, aj = a[:, None], a[None, :]
             coef = (b, ai - b, aj - b, 1.0 - ai - aj + b)
             self._mix_coef[key] = coef
         c_rr, c_rp, c_pr, c_pp = coef
         kk = y[:k, :k]
-        kro, kpv = y[:k, k : k + L], y[:k, k + L :]
-        roro, ropv = y[k : k + L, k : k + L], y[k : k + L, k + L :]
-        pvro, pvpv = y[k + L :, k : k + L], y[k + L :, k + L :]
+        kro, kpv = y[:k, k : k + lu], y[:k, k + lu :]
+        roro, ropv = y[k : k + lu, k : k + lu], y[k : k + lu, k + lu :]
+        pvro, pvpv = y[k + lu :, k : k + lu], y[k + lu :, k + lu :]
         kr = kro * a[None, :] + kpv * (1.0 - a)[None, :]
-        rk = y[k : k + L, :k] * a[:, None] + y[k + L :, :k] * (1.0 - a)[:, None]
+        rk = y[k : k + lu, :k] * a[:, None] + y[k + lu :, :k] * (1.0 - a)[:, None]
         rr = c_rr * roro + c_rp * ropv + c_pr * pvro + c_pp * pvpv
-        out = np.empty((k + L, k + L))
+        out = np.empty((k + lu, k + lu))
         out[:k, :k] = kk
         out[:k, k:] = kr
         out[k:, :k] = rk
@@ -286,8 +385,8 @@ class LiftedLoop:
         return out
 
     def keep_for(self, rtt_estimate: int, rtt_pmf: FloatArray | None) -> FloatArray:
-        """``keep`` of an answered packet that arrives with RTT distributed as ``rtt_pmf``
-        (ticks 0 ..; None: lost)."""
+        """``keep`` (per tick) of an answered packet that arrives with RTT distributed as
+        ``rtt_pmf`` (ticks 0 ..; None: lost)."""
         L = self.L
         if rtt_pmf is None:
             return np.ones(L)
@@ -311,8 +410,8 @@ class LiftedLoop:
     def networked_reduced(self, a: FloatArray) -> FloatArray:
         """The constant-RTT closed loop without the ideal, on the subspace V = R it keeps
         (every packet arrives when predicted, so the timeline is what the plant applies)."""
-        L = self.L
-        rows = np.r_[0:2, self.ir : self.ir + L]
+        lu, nx = self.L * self.nu, self.nx
+        rows = np.r_[0:nx, self.ir : self.ir + lu]
         out = a[np.ix_(rows, rows)].copy()
-        out[:, 2:] += a[np.ix_(rows, np.arange(self.iv, self.iv + L))]
+        out[:, nx:] += a[np.ix_(rows, np.arange(self.iv, self.iv + lu))]
         return np.asarray(out)

@@ -47,15 +47,19 @@ class NetworkModes:
 
 @dataclass(frozen=True)
 class Moments:
-    """Stationary moments of the lifted state: total ``E[z z']``, ``E[z w']`` and ``E[u^2]``
-    (the input the plant applies), and how the solve went."""
+    """Stationary moments of the lifted state: total ``E[z z']``, ``E[z w']`` and ``E[u u']``
+    (the input the plant applies; ``u2`` its trace), and how the solve went."""
 
     s: FloatArray
     c: FloatArray
-    u2: float
+    uu: FloatArray
     iterations: int
     residual: float
     ms_stable: bool
+
+    @property
+    def u2(self) -> float:
+        return float(np.trace(self.uu))
 
 
 class _Sandwich:
@@ -119,27 +123,27 @@ class _Groups:
             out += p * self.post.apply(loop.mix_second(y, keep))
         return out
 
-    def u_second(self, x: FloatArray) -> float:
-        """E[u^2] of the applied input (the register's head after the answer)."""
+    def u_second(self, x: FloatArray) -> FloatArray:
+        """E[u u'] of the applied input (the register's head after the answer)."""
         loop = self.loop
-        k = loop.kdim
-        total = 0.0
+        k, nu = loop.kdim, loop.nu
+        total = np.zeros((nu, nu))
         for _, p, keep, pre in self.items:
             y = pre @ x @ pre.T
-            total += p * float(loop.mix_second(y, keep)[k, k])
+            total += p * loop.mix_second(y, keep)[k : k + nu, k : k + nu]
         return total
 
 
 def _augment(
     loop: LiftedLoop, s: FloatArray, c: FloatArray, weight: float, w: FloatArray, sw: FloatArray
 ) -> FloatArray:
-    n = loop.n
+    n, ny = loop.n, loop.ny
     x = np.zeros((loop.nb, loop.nb))
     x[:n, :n] = s
-    x[:n, n + 2 :] = c
-    x[n + 2 :, :n] = c.T
-    x[n : n + 2, n : n + 2] = weight * w
-    x[n + 2 :, n + 2 :] = weight * sw
+    x[:n, n + ny :] = c
+    x[n + ny :, :n] = c.T
+    x[n : n + ny, n : n + ny] = weight * w
+    x[n + ny :, n + ny :] = weight * sw
     return x
 
 
@@ -194,7 +198,8 @@ def stationary_moments(
             )
     cvec = scipy.linalg.solve(big, rhs)
     cs = [cvec[j * 2 * n : (j + 1) * 2 * n].reshape((n, 2), order="F") for j in range(nm)]
-    zero_c, zero_s, zero_w = np.zeros((n, 2)), np.zeros((n, n)), np.zeros((2, 2))
+    zero_c, zero_s = np.zeros((n, 2)), np.zeros((n, n))
+    zero_n, zero_w = np.zeros((loop.ny, loop.ny)), np.zeros((2, 2))
 
     def forcing(noise: bool, reference: bool) -> FloatArray:
         parts = [
@@ -204,7 +209,7 @@ def stationary_moments(
                     zero_s,
                     cs[i] if reference else zero_c,
                     pi[i],
-                    w if noise else zero_w,
+                    w if noise else zero_n,
                     sw if reference else zero_w,
                 )
             )
@@ -220,12 +225,15 @@ def stationary_moments(
     try:
         # only the sign of its smallest eigenvalue matters: a looser tolerance
         s_probe = solver.solve(probe, tol=max(tol, 1e-6)).sum(axis=0)
-        keep = np.r_[0:2, 4:n]
+        keep = loop.networked_index
         ms_stable = bool(np.linalg.eigvalsh(s_probe[np.ix_(keep, keep)])[0] > 0.0)
     except ArithmeticError:
         ms_stable = False
-    u2 = sum(groups[i].u_second(_augment(loop, ss[i], cs[i], pi[i], w, sw)) for i in range(nm))
-    return Moments(ss.sum(axis=0), np.sum(cs, axis=0), float(u2), solver.count, solver.residual, ms_stable)
+    uu = sum(
+        (groups[i].u_second(_augment(loop, ss[i], cs[i], pi[i], w, sw)) for i in range(nm)),
+        np.zeros((loop.nu, loop.nu)),
+    )
+    return Moments(ss.sum(axis=0), np.sum(cs, axis=0), uu, solver.count, solver.residual, ms_stable)
 
 
 class _Solver:
@@ -241,7 +249,6 @@ class _Solver:
         self.residual = 0.0
         n, nm = loop.n, modes.n_modes
         pi = modes.stationary
-        self.zero_c, self.zero_w = np.zeros((n, 2)), np.zeros((2, 2))
         abar = sum(pi[i] * g.mean[:, :n] for i, g in enumerate(groups))
         self.stein = _Stein(np.asarray(abar))
         # for a chain of modes: the doubling of sum_k (P' kron L)^k with L(X) = Abar X Abar'
@@ -295,11 +302,11 @@ def ms_spectral_radius(loop: LiftedLoop, modes: NetworkModes, *, tol: float = 1e
     """Spectral radius of the second-moment operator of the networked loop (the ideal left
     out): below one exactly when the loop is mean-square stable."""
     n, nm = loop.n, modes.n_modes
-    keep = np.r_[0:2, 4:n]
+    keep = loop.networked_index
     m = keep.size
     groups = [_Groups(loop, b) for b in modes.branches]
     p = modes.transition
-    w = np.zeros((2, 2))
+    w, zero_w = np.zeros((loop.ny, loop.ny)), np.zeros((2, 2))
 
     def matvec(vec: FloatArray) -> FloatArray:
         ss = np.asarray(vec).reshape(nm, m, m)
@@ -308,7 +315,7 @@ def ms_spectral_radius(loop: LiftedLoop, modes: NetworkModes, *, tol: float = 1e
             full = np.zeros((n, n))
             full[np.ix_(keep, keep)] = ss[i]
             outs.append(
-                groups[i].second(_augment(loop, full, np.zeros((n, 2)), 0.0, w, w))[np.ix_(keep, keep)]
+                groups[i].second(_augment(loop, full, np.zeros((n, 2)), 0.0, w, zero_w))[np.ix_(keep, keep)]
             )
         return np.concatenate([_mix(p, outs, j).ravel() for j in range(nm)])
 

@@ -20,8 +20,9 @@ from ..config import Config, ConfigError, ControllerConfig
 from ..network.wire import ControlPacket, StatePacket
 from ..rules import ControllerCore, IdealLaw, ReferenceWindow
 from .lqr import axis_lqr_gain
+from .lti import LtiDesign, LtiPlanner
 
-__all__ = ["UNIT_COUNTERS", "ControlUnit", "ideal_law", "law_gain"]
+__all__ = ["UNIT_COUNTERS", "ControlUnit", "ideal_law", "law_gain", "run_gain"]
 
 UNIT_COUNTERS = (
     "horizon_overruns",
@@ -36,20 +37,33 @@ UNIT_COUNTERS = (
 FloatArray = NDArray[np.float64]
 
 
-def law_gain(cfg: ControllerConfig, time_step: float) -> FloatArray:
-    """The law's gain: the paper's LQR (k1, k2), or the servo's LQI (k1, k2, k3)."""
-    if cfg.tracking == "servo":
+def law_gain(cfg: ControllerConfig, time_step: float, lti: LtiDesign | None = None) -> FloatArray:
+    """The law's gain: the paper's LQR (k1, k2), the servo's LQI (k1, k2, k3), or an lti
+    plant's K (m, n)."""
+    if lti is not None:
+        gain = lti.gain
+    elif cfg.tracking == "servo":
         from .tracking import servo_gain
 
-        gain = servo_gain((cfg.q[0], cfg.q[1]), cfg.q_integral, cfg.r, time_step)
+        gain = servo_gain(cfg.axis_q, cfg.q_integral, cfg.axis_r, time_step)
     else:
-        gain = axis_lqr_gain(cfg.q, cfg.r)
+        gain = axis_lqr_gain(cfg.axis_q, cfg.axis_r)
     gain = np.ascontiguousarray(gain, dtype=float)
     if not np.isfinite(gain).all():
         raise ConfigError(
-            f"controller.q = {list(cfg.q)}, controller.r = {cfg.r:g}: the LQR has no finite solution for these weights"
+            f"controller.q = {list(cfg.q)}, controller.r = {cfg.r}: the LQR has no finite solution for these weights"
         )
     return gain
+
+
+def run_gain(cfg: Config) -> FloatArray:
+    """The law's gain of a run's config (:func:`law_gain`; an lti plant's K)."""
+    lti = None
+    if cfg.plant.kind == "lti":
+        from .lti import LtiDesign
+
+        lti = LtiDesign.from_config(cfg)
+    return law_gain(cfg.controller, cfg.sim.time_step_s, lti)
 
 
 class ControlUnit(ControllerCore):
@@ -71,6 +85,8 @@ class ControlUnit(ControllerCore):
         Answer as if the state arrived at once (the ideal loop: no RTT, every state answered).
     mpc_limits : (velocity limits, position limits), one per axis, optional
         The MPC's state limits; default ``controller.mpc``'s on every axis.
+    lti : LtiDesign, optional
+        An lti plant's model and law: the plan is :class:`~npcs.control.lti.LtiPlanner`'s.
     """
 
     def __init__(
@@ -83,11 +99,14 @@ class ControlUnit(ControllerCore):
         noise_std: tuple[float, float] = (1e-3, 1e-3),
         immediate: bool = False,
         mpc_limits: tuple[list[float], list[tuple[float, float]]] | None = None,
+        lti: LtiDesign | None = None,
     ) -> None:
         n_axes = int(np.asarray(reference.at_ticks(0, 1)).shape[0])
-        gain = law_gain(cfg, time_step)
-        planner = None
-        if cfg.kind == "mpc":
+        gain = law_gain(cfg, time_step, lti)
+        planner: object = None
+        if lti is not None:
+            planner = LtiPlanner(lti, reference, cfg)
+        elif cfg.kind == "mpc":
             if not math.isfinite(accel_limit):
                 raise ConfigError("controller.kind = 'mpc' needs a finite plant.accel_limit_mps2")
             try:
@@ -98,7 +117,7 @@ class ControlUnit(ControllerCore):
                     [cfg.mpc.position_limits] * n_axes,
                 )
                 planner = MPCPlanner(
-                    n_axes, reference, horizon=cfg.horizon, dt=time_step, q=(cfg.q[0], cfg.q[1]), r=cfg.r,
+                    n_axes, reference, horizon=cfg.horizon, dt=time_step, q=cfg.axis_q, r=cfg.axis_r,
                     accel_limit=accel_limit, settings=cfg.mpc, velocity_limits=vel, position_limits=pos,
                 )  # fmt: skip
             except ImportError:
@@ -107,7 +126,7 @@ class ControlUnit(ControllerCore):
         super().__init__(
             n_axes,
             time_step=time_step,
-            gain=gain,
+            gain=gain if lti is None else np.zeros(2),
             horizon=cfg.horizon,
             delay_margin=cfg.delay_margin,
             use_predictor=cfg.use_predictor,
@@ -125,7 +144,7 @@ class ControlUnit(ControllerCore):
             accel_limit=accel_limit,
             kalman=cfg.state_filter == "kalman",
             kalman_accel_std=kf.accel_std,
-            kalman_noise_std=tuple(noise_std if kf.noise_std is None else kf.noise_std),
+            kalman_noise_std=tuple(noise_std[:2] if kf.noise_std is None else kf.noise_std),
             planner=planner,
         )
         self.cfg = cfg
@@ -137,6 +156,11 @@ class ControlUnit(ControllerCore):
     def from_config(cls, cfg: Config, *, reference: ReferenceWindow, immediate: bool = False) -> ControlUnit:
         """The control unit of a run's config (its plant's limit and noise; on the arm the MPC's
         limits default to its workspace box and, per axis, its TCP speed over sqrt 3)."""
+        lti = None
+        if cfg.plant.kind == "lti":
+            from .lti import LtiDesign
+
+            lti = LtiDesign.from_config(cfg)
         return cls(
             cfg.controller,
             time_step=cfg.sim.time_step_s,
@@ -145,6 +169,7 @@ class ControlUnit(ControllerCore):
             noise_std=(cfg.plant.noise_std[0], cfg.plant.noise_std[1]),
             immediate=immediate,
             mpc_limits=_arm_limits(cfg) if cfg.controller.kind == "mpc" else None,
+            lti=lti,
         )
 
     @property
@@ -173,7 +198,7 @@ class ControlUnit(ControllerCore):
 
 def _arm_limits(cfg: Config) -> tuple[list[float], list[tuple[float, float]]] | None:
     """The arm's limits for the MPC, per Cartesian axis, where controller.mpc leaves them open."""
-    if cfg.plant.kind == "axis":
+    if cfg.plant.kind in ("axis", "lti"):
         return None
     m, ur = cfg.controller.mpc, cfg.plant.ur
     speed = ur.tcp_speed_mps / math.sqrt(3.0)  # the box inside the TCP's speed ball
@@ -192,7 +217,7 @@ def ideal_law(cfg: Config, reference: ReferenceWindow, n_axes: int) -> IdealLaw:
     """The ideal loop's controller: the same kind, tracking and filter as the networked one,
     answering every state of the ideal twin at once (the paper's law needs no unit)."""
     limit = cfg.plant.accel_limit_mps2
-    if paper_law(cfg.controller):
-        return IdealLaw(n_axes, axis_lqr_gain(cfg.controller.q, cfg.controller.r), limit)
+    if paper_law(cfg.controller) and cfg.plant.kind != "lti":
+        return IdealLaw(n_axes, axis_lqr_gain(cfg.controller.axis_q, cfg.controller.axis_r), limit)
     unit = ControlUnit.from_config(cfg, reference=reference, immediate=True)
-    return IdealLaw(n_axes, unit.gain[:2], limit, unit)
+    return IdealLaw(n_axes, np.ravel(unit.gain)[:2] if cfg.plant.kind != "lti" else np.zeros(2), limit, unit)

@@ -73,7 +73,7 @@ class Margins:
 
 
 def margins_of(cfg: Config) -> Margins:
-    gain = axis_lqr_gain(cfg.controller.q, cfg.controller.r)
+    gain = axis_lqr_gain(cfg.controller.axis_q, cfg.controller.axis_r)
     t = np.arange(0.0, cfg.sim.duration_s, cfg.sim.time_step_s)
     return Margins(delay_margin_s(gain), frozen_delay_margin_s(gain, theta_schedule(cfg.plant.variation, t)))
 

@@ -32,6 +32,10 @@ def make_plants(cfg: Config, n_ticks: int | None = None) -> tuple[Plant, Plant, 
         from .axis import make_axis_plants
 
         return make_axis_plants(cfg)
+    if kind == "lti":
+        from .lti import make_lti_plants
+
+        return make_lti_plants(cfg)
     if kind == "ur5_rtde":
         from .rtde import make_rtde_plants
 

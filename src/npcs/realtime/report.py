@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..config import Config
-from ..control.unit import UNIT_COUNTERS, law_gain
+from ..control.unit import UNIT_COUNTERS, run_gain
 from ..metrics import AXIS_NAMES, PER_AXIS, metrics_from_trace
 from ..model import NOMINAL_THETA
 from ..network.auth import REJECT_REASONS
@@ -99,7 +99,7 @@ def assemble(
         ticks_run=plant.ticks_run,
         diverged=plant.diverged,
         rtt_samples_ticks=view.rtt_samples,
-        lqr_gain=law_gain(cfg.controller, dt),
+        lqr_gain=run_gain(cfg),
         counts=_counts(plant, view.csum),
         wall_time_s=wall_time_s,
         compute_s=(view.csum.get("compute_time_p50_s"), view.csum.get("compute_time_p99_s")),

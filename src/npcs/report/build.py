@@ -143,7 +143,7 @@ def _method(cfg: Config) -> list[str]:
     c, p, net = cfg.controller, cfg.plant, cfg.network.forward
     from ..control.lqr import axis_lqr_gain
 
-    k = axis_lqr_gain(c.q, c.r)
+    k = axis_lqr_gain(c.axis_q, c.axis_r)
     return [
         f"Plant: one Cartesian axis, x1' = x2, x2' = theta1 u + theta2 x2 + theta3, T = {cfg.sim.time_step_s * 1000:g} ms; "
         f"theta follows the '{p.variation}' schedule (docs/design.md); Gaussian sensor noise, std "
