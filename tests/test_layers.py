@@ -2,7 +2,7 @@
 
 Layers, lowest first (a module may import its own layer's and lower ones):
 
-0. ``errors``, ``config``, ``seeding``, ``model``, ``reference``, ``rules`` (the compiled rules),
+0. ``errors``, ``config``, ``seeding``, ``model``, ``lti``, ``reference``, ``rules`` (the compiled rules),
    ``netem_syntax``, ``clikit``, ``ur_models``;
 1. the core: ``control``, ``network``, ``plants``;
 2. what every runner shares: ``metrics``, ``result``, ``loop``, ``interop``;
@@ -24,7 +24,7 @@ import npcs
 
 ROOT = Path(npcs.__file__).resolve().parent
 LAYER = {
-    **dict.fromkeys(("errors", "config", "seeding", "model", "reference", "rules", "netem_syntax", "clikit",
+    **dict.fromkeys(("errors", "config", "seeding", "model", "lti", "reference", "rules", "netem_syntax", "clikit",
                      "ur_models", "data"), 0.0),
     **dict.fromkeys(("control", "network", "plants"), 1.0),
     **dict.fromkeys(("metrics", "result", "loop", "interop", "capture"), 2.0),

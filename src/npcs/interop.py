@@ -2,11 +2,14 @@
 
 * :func:`to_pandas`: a run's trace as a DataFrame indexed by time (``t`` [s]).
 * :func:`to_control`: a run as ``control.TimeResponseData``: the plant's true state as states
-  and outputs, the applied input and the position reference as inputs.
-* :func:`plant_statespace`: the axis plant as ``control.StateSpace`` (continuous, or the exact
-  zero-order-hold model at the run's sample time), its parameters those at t = 0.
-* :func:`closed_loop_statespace`: the delay-free sampled loop ``u = -K (x - r)`` with the
-  reference (position, velocity) as inputs and (x1, x2, u) as outputs.
+  and its outputs as outputs, the applied input(s) and the (first output's) reference as
+  inputs.
+* :func:`plant_statespace`: the axis plant (its parameters those at t = 0) or an lti plant as
+  ``control.StateSpace``: continuous, or the exact zero-order-hold model at the run's sample
+  time.
+* :func:`closed_loop_statespace`: the delay-free sampled loop: the axis's ``u = -K (x - r)``
+  with the reference (position, velocity) as inputs and (x1, x2, u) as outputs; an lti
+  plant's ``u = -K x + (K Nx + Nu) r`` with ``r`` as input and (y, u) as outputs.
 
 python-control is the ``[control]`` / ``[test]`` extra; a missing one is a one-line error.
 """
@@ -56,11 +59,16 @@ def to_pandas(result: RunResult) -> pd.DataFrame:
 
 def to_control(result: RunResult) -> Any:
     """The run as ``control.TimeResponseData`` (one axis: states and outputs x1, x2; inputs
-    u and r)."""
+    u and r; an lti plant: states x, outputs y, inputs u and r)."""
     control = _control()
     trace = _trace(result)
+    cfg = getattr(result, "config", None)
+    if cfg is not None and cfg.plant.kind == "lti":
+        return _lti_response(control, trace, cfg)
     if "x1" not in trace:
-        raise ValueError("to_control covers the one-axis plant (this trace has per-axis columns)")
+        raise ValueError(
+            "to_control covers the one-axis plant and lti plants (this trace has per-axis columns)"
+        )
     states = np.vstack([trace["x1"], trace["x2"]])
     inputs = np.vstack([trace["u"], trace["r"]])
     return control.TimeResponseData(
@@ -76,9 +84,37 @@ def to_control(result: RunResult) -> Any:
     )
 
 
+def _lti_response(control: Any, trace: dict[str, np.ndarray], cfg: Config) -> Any:
+    from .metrics import AXIS_NAMES
+
+    lti = cfg.plant.lti
+    n, m, p = lti.n_states, lti.n_inputs, lti.n_outputs
+    rows = max(m, p)
+
+    def col(q: str, i: int) -> np.ndarray:
+        return np.asarray(trace[q if rows == 1 else f"{q}_{AXIS_NAMES[i]}"])
+
+    states = np.vstack([col("x2", i) for i in range(n)])
+    outputs = np.vstack([col("x1", i) for i in range(p)])
+    inputs = np.vstack([*(col("u", i) for i in range(m)), col("r", 0)])
+    return control.TimeResponseData(
+        np.asarray(trace["t"]),
+        outputs,
+        states,
+        inputs,
+        output_labels=[f"y{i + 1}" for i in range(p)],
+        state_labels=[f"x{i + 1}" for i in range(n)],
+        input_labels=[*(f"u{i + 1}" for i in range(m)), "r"],
+        title="npcs run",
+        sysname="npcs",
+    )
+
+
 def _axis(cfg: Config) -> tuple[float, float]:
     if cfg.plant.kind != "axis":
-        raise ConfigError(f"plant.kind = {cfg.plant.kind!r}: the state-space form covers the axis plant")
+        raise ConfigError(
+            f"plant.kind = {cfg.plant.kind!r}: the state-space form covers the axis and lti plants"
+        )
     from .model import theta_schedule
 
     theta = theta_schedule(cfg.plant.variation, np.zeros(1))[0]
@@ -86,9 +122,18 @@ def _axis(cfg: Config) -> tuple[float, float]:
 
 
 def plant_statespace(cfg: Config, *, discrete: bool = True) -> Any:
-    """``x1' = x2, x2' = theta1 u + theta2 x2`` as ``control.StateSpace`` (the bias left
-    out), sampled exactly at ``sim.time_step_s`` unless ``discrete`` is false."""
+    """``x1' = x2, x2' = theta1 u + theta2 x2`` (the bias left out) or an lti plant's
+    ``(A, B, C)`` as ``control.StateSpace``, sampled exactly at ``sim.time_step_s`` unless
+    ``discrete`` is false."""
     control = _control()
+    if cfg.plant.kind == "lti":
+        from .lti import LtiModel
+
+        mdl = LtiModel.from_config(cfg.plant.lti, cfg.sim.time_step_s)
+        d = np.zeros((mdl.p, mdl.m))
+        if not discrete:
+            return control.ss(mdl.a, mdl.b, mdl.c, d)
+        return control.ss(mdl.phi, mdl.gamma, mdl.c, d, mdl.dt)
     t1, t2 = _axis(cfg)
     if not discrete:
         return control.ss([[0.0, 1.0], [0.0, t2]], [[0.0], [t1]], np.eye(2), np.zeros((2, 1)))
@@ -100,8 +145,18 @@ def plant_statespace(cfg: Config, *, discrete: bool = True) -> Any:
 
 def closed_loop_statespace(cfg: Config) -> Any:
     """The sampled loop without delay, ``x+ = (Phi - Gamma K) x + Gamma K r``: inputs the
-    reference (position, velocity), outputs (x1, x2, u)."""
+    reference (position, velocity), outputs (x1, x2, u); an lti plant's
+    ``x+ = (Phi - Gamma K) x + Gamma (K Nx + Nu) r``: input r, outputs (y, u)."""
     control = _control()
+    if cfg.plant.kind == "lti":
+        from .control.lti import LtiDesign
+
+        des = LtiDesign.from_config(cfg)
+        mdl, k = des.model, des.gain
+        f = des.ref_gain[:, None]
+        c = np.vstack([mdl.c, -k])
+        d = np.vstack([np.zeros((mdl.p, 1)), f])
+        return control.ss(mdl.phi - mdl.gamma @ k, mdl.gamma @ f, c, d, mdl.dt)
     from .control.lqr import axis_lqr_gain
     from .model import linear_model
 

@@ -15,13 +15,10 @@ measurement's second column is zero), and input ``i``. Rows past ``m`` carry no 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-
-if TYPE_CHECKING:
-    from .config import LtiConfig
 
 __all__ = ["LtiModel", "check_weights", "weight_matrix"]
 
@@ -56,8 +53,9 @@ def weight_matrix(value: Any, dim: int, name: str, *, definite: bool) -> FloatAr
     return arr
 
 
-def check_weights(lti: LtiConfig, q: Any, r: Any) -> None:
-    """The LQR weights' shapes for this plant (``controller.q``: n, ``controller.r``: m)."""
+def check_weights(lti: Any, q: Any, r: Any) -> None:
+    """The LQR weights' shapes for the plant ``lti`` (a ``plant.lti`` config; ``controller.q``:
+    n, ``controller.r``: m). This module sits below the config and takes it by its fields."""
     weight_matrix(q, lti.n_states, "controller.q", definite=False)
     weight_matrix(r, lti.n_inputs, "controller.r", definite=True)
 
@@ -117,7 +115,8 @@ class LtiModel:
         return cls(a, b, c, float(dt), e[:n, :n].copy(), e[:n, n:].copy(), np.linalg.pinv(c), nx, nu)
 
     @classmethod
-    def from_config(cls, lti: LtiConfig, dt: float) -> LtiModel:
+    def from_config(cls, lti: Any, dt: float) -> LtiModel:
+        """From a ``plant.lti`` config (its ``a``, ``b``, ``c``)."""
         return cls.build(lti.a, lti.b, lti.c, dt)
 
 

@@ -71,6 +71,9 @@ class LtiPlanner:
         mdl = design.model
         self._phi, self._gamma, self._k = mdl.phi, mdl.gamma, design.gain
         self._rf = design.ref_gain
+        self._acl = self._phi - self._gamma @ self._k
+        self._open_cache: dict[int, tuple[FloatArray, FloatArray]] = {}
+        self._closed_cache: dict[int, tuple[FloatArray, FloatArray]] = {}
 
     def plan(
         self,
@@ -90,26 +93,61 @@ class LtiPlanner:
         end = s + width
         xhat = mdl.c_pinv @ state[: mdl.p, 0]
         ref = self.reference.at_ticks(m, end)[0, :, 0]  # the first output's reference (C1 Nx = 1)
-        phi, gamma, k, rf = self._phi, self._gamma, self._k, self._rf
+        k, rf = self._k, self._rf
         out[:] = 0.0
-        if self.use_predictor:
-            closed = a if self.use_old_control else m
-            x = xhat
-            for j in range(m, end):
-                u = planned[:nu, j - m] if j < closed else rf * ref[j - m] - k @ x
-                if j >= s:
-                    out[:nu, j - s] = u
-                x = phi @ x + gamma @ u
+        if self.use_predictor and self.use_old_control:
+            # the model through the inputs already sent, then the loop closed from a
+            out[:nu, : a - s] = planned[:nu, s - m : a - m]
+            self._closed(self._open(xhat, planned[:nu, : a - m]), ref[a - m :], out[:nu, a - s :])
+        elif self.use_predictor:
+            self._closed(self._closed_state(xhat, ref[: s - m]), ref[s - m :], out[:nu])
         elif self.delayed_lqr:
             out[:nu, :] = (rf * ref[0] - k @ xhat)[:, None]
-        else:
-            for j in range(s, a):
-                out[:nu, j - s] = planned[:nu, j - m] if self.use_old_control else rf * ref[j - m] - k @ xhat
-            x = xhat
-            for j in range(a, end):
-                u = rf * ref[j - m] - k @ x
-                out[:nu, j - s] = u
-                x = phi @ x + gamma @ u
+        else:  # the paper's reading: y taken as the state at arrival
+            if self.use_old_control:
+                out[:nu, : a - s] = planned[:nu, s - m : a - m]
+            else:
+                out[:nu, : a - s] = rf[:, None] * ref[None, s - m : a - m] - (k @ xhat)[:, None]
+            self._closed(xhat, ref[a - m :], out[:nu, a - s :])
+
+    def _open(self, x: FloatArray, inputs: FloatArray) -> FloatArray:
+        """The model's state after the inputs (nu, L): ``Phi^L x + [Phi^(L-1) Gamma .. Gamma] u``."""
+        n_steps = inputs.shape[1]
+        mats = self._open_cache.get(n_steps)
+        if mats is None:
+            mats = self._powers(self._phi, self._gamma, n_steps)
+            self._open_cache[n_steps] = mats
+        power, stack = mats
+        return np.asarray(power @ x + stack @ inputs.T.ravel())
+
+    def _closed_state(self, x: FloatArray, ref: FloatArray) -> FloatArray:
+        """The closed loop's state after ``len(ref)`` ticks of the law from ``x``."""
+        n_steps = ref.shape[0]
+        mats = self._closed_cache.get(n_steps)
+        if mats is None:
+            mats = self._powers(self._acl, self._gamma @ self._rf[:, None], n_steps)
+            self._closed_cache[n_steps] = mats
+        power, stack = mats
+        return np.asarray(power @ x + stack @ ref)
+
+    @staticmethod
+    def _powers(a: FloatArray, b: FloatArray, n_steps: int) -> tuple[FloatArray, FloatArray]:
+        """``a^L`` and ``[a^(L-1) b, .., a b, b]`` (n, L * columns of b)."""
+        blocks = []
+        power = np.eye(a.shape[0])
+        for _ in range(n_steps):
+            blocks.append(power @ b)
+            power = a @ power
+        stack = np.hstack(blocks[::-1]) if blocks else np.zeros((a.shape[0], 0))
+        return power, stack
+
+    def _closed(self, x: FloatArray, ref: FloatArray, out: FloatArray) -> None:
+        """The law from state ``x`` over ``out``'s ticks, the model stepped with each input."""
+        phi, gamma, k, rf = self._phi, self._gamma, self._k, self._rf
+        for j in range(out.shape[1]):
+            u = rf * ref[j] - k @ x
+            out[:, j] = u
+            x = phi @ x + gamma @ u
 
 
 def lti_delay_margin(design: LtiDesign) -> DelayMargin | None:
