@@ -175,9 +175,9 @@ class _Stein:
 def stationary_moments(
     loop: LiftedLoop, modes: NetworkModes, *, tol: float = 1e-9, maxiter: int = 10
 ) -> Moments:
-    """Solve the stationary moment equations above, the noise's and the reference's parts
-    apart (each to its own scale), and ``(I - T) S = I`` for the mean-square test: a positive
-    definite solution exists exactly when the spectral radius of ``T`` is below one."""
+    """Solve ``(I - T) S = I`` for the mean-square test (a positive definite solution exists
+    exactly when the spectral radius of ``T`` is below one) and, for a stable loop, the
+    stationary moment equations above."""
     spec = loop.spec
     n, nm = loop.n, modes.n_modes
     w, sw, rot = spec.noise_moment(), spec.reference_moment(), spec.rotation()
@@ -218,9 +218,6 @@ def stationary_moments(
         return np.concatenate([_mix(p, parts, j).ravel() for j in range(nm)])
 
     solver = _Solver(loop, groups, modes, tol, maxiter)
-    s_noise = solver.solve(forcing(True, False))
-    s_ref = solver.solve(forcing(False, True))
-    ss = s_noise + s_ref
     probe = np.concatenate([pi[j] * np.eye(n).ravel() for j in range(nm)])
     try:
         # only the sign of its smallest eigenvalue matters: a looser tolerance
@@ -229,6 +226,15 @@ def stationary_moments(
         ms_stable = bool(np.linalg.eigvalsh(s_probe[np.ix_(keep, keep)])[0] > 0.0)
     except ArithmeticError:
         ms_stable = False
+    if not ms_stable:  # no stationary moments to solve for
+        zero = np.zeros((n, n))
+        return Moments(
+            zero, np.sum(cs, axis=0), np.zeros((loop.nu, loop.nu)), solver.count, solver.residual, False
+        )
+    # the noise's and the reference's parts in one solve, a decade tighter: the reference's
+    # part is the larger, and the noise's (the RSS of a loop that tracks as its ideal) must
+    # still be resolved far below it
+    ss = solver.solve(forcing(True, True), tol=0.1 * tol)
     uu = sum(
         (groups[i].u_second(_augment(loop, ss[i], cs[i], pi[i], w, sw)) for i in range(nm)),
         np.zeros((loop.nu, loop.nu)),
