@@ -297,3 +297,30 @@ def test_interop_zero_delay_run_equals_python_control_and_round_trips() -> None:
     assert np.max(np.abs(loop.outputs[2] - run.trace["u"])) < 1e-9
     plant = plant_statespace(cfg)
     assert plant.dt == T and np.allclose(plant.A, [[1.0, T], [0.0, 1.0]])
+
+
+def test_the_report_shows_the_analysis_of_the_paper_loop_made_exact(tmp_path) -> None:
+    """npcs reproduce's analysis section: the boundaries per controller mode (the exact 47
+    ticks without predictor, 145 with it), a stability map that agrees with the boundary
+    where there is no loss, and nothing for a plant outside the analysis (the arm)."""
+    from npcs.config import Config
+    from npcs.report.analysis import analysis_section, paper_analysis
+    from npcs.report.page import Page
+
+    res = paper_analysis(Config(), [], full=False)
+    assert res is not None
+    assert res.boundary == {
+        "with predictor": 145,
+        "without predictor, paper's reading": 47,
+        "without predictor, delayed LQR": 47,
+    }
+    for rtt, loss, stable, _rss in res.stability["without predictor, paper's reading"]:
+        if loss == 0.0:
+            assert stable == (rtt < 47 * T), rtt
+    assert all(p[2] for p in res.stability["with predictor"])  # every map RTT is below 145 ticks
+    page = Page("t")
+    analysis_section(page, res)
+    page.write(tmp_path)
+    text = (tmp_path / "report.md").read_text()
+    assert "47 ticks = 376 ms" in text and "145 ticks = 1160 ms" in text
+    assert paper_analysis(load_config(None, ["controller.tracking=servo"]), [], full=False) is None

@@ -16,6 +16,10 @@ from ..experiments.stats import FULL_SEEDS, column, group, summarise
 from ..experiments.store import read_table
 from ..result import read_trace
 from . import controllers as _controllers
+from .analysis import CAPTION as ANALYSIS_CAPTION
+from .analysis import FIGURE as ANALYSIS_FIGURE
+from .analysis import analysis_section, paper_analysis
+from .analysis import draw as draw_analysis
 from .draw import draw_figures
 from .figures import FIGURES, _plt, draw_all
 from .page import Page
@@ -236,6 +240,10 @@ def build_report(
         page.table(["finding", "verdict", "this run"], [[c.paper, c.verdict, c.evidence] for c in beyond])
         page.bullets([f"{c.key}: {c.criterion}" for c in beyond])
     _controllers.section(page, rows)
+    analysed = paper_analysis(base, rows, full=(meta or {}).get("form") == "full")
+    if analysed is not None:
+        analysis_section(page, analysed)
+        drawn.append(draw_analysis(_plt(), analysed, out))
     rt = realtime_claims(rows)
     if rt:
         page.heading("Real time over the testbed")
@@ -254,7 +262,12 @@ def build_report(
                 page.table(header, body)
     page.heading("Figures")
     for file in drawn:
-        page.image(file, FIGURES.get(file, _controllers.FIGURES.get(file, file)))
+        page.image(
+            file,
+            FIGURES.get(
+                file, _controllers.FIGURES.get(file, ANALYSIS_CAPTION if file == ANALYSIS_FIGURE else file)
+            ),
+        )
     page.heading("Tables")
     for exp, heading in _TABLES:
         if group(rows, exp):
