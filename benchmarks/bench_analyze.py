@@ -11,7 +11,8 @@
    of the process tree. Target: <= 10 s with 2 jobs on 2 cores.
 3. Unless ``--no-check``: predicted RSS against the median of 20 simulated 60 s runs at the
    targets' points (constant RTT with Bernoulli loss, with Gilbert-Elliott loss, i.i.d.
-   delays), with the ratio (target: within 10 %).
+   delays), with the ratio (target: within 10 %), for the paper's axis and for the DC motor
+   of ``examples/dc_motor.toml`` (an lti plant; ``--motor-only``: just those).
 
 Medians over ``--repeat`` runs, with their range (min - max).
 """
@@ -26,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
@@ -58,6 +60,11 @@ POINTS = {
         *both("loss", kind="bernoulli", rate=0.1),
     ],
 }
+
+
+MOTOR = str(Path(__file__).resolve().parent.parent / "examples" / "dc_motor.toml")
+"""The three-state DC motor (an lti plant) checked at the same points."""
+MOTOR_POINTS = [k for k in POINTS if not k.startswith("uniform jitter +-20 ms forward")]
 
 
 def spread(xs: list[float], unit: str = "ms", scale: float = 1e3) -> str:
@@ -97,20 +104,23 @@ def bench_map(size: int, jobs: int, repeat: int) -> tuple[list[float], list[floa
     return walls, cpus
 
 
-def check(seeds: int) -> None:
+def check(seeds: int, jobs: int, motor_only: bool = False) -> None:
     from npcs import load_config
     from npcs.analysis import analyze, simulate_check
 
     print(f"\npredicted RSS against the median of {seeds} simulated 60 s runs (interquartile range)")
-    for name, sets in POINTS.items():
-        cfg = load_config(None, [*EXACT, *sets])
+    cases = [] if motor_only else [(name, None, [*EXACT, *sets]) for name, sets in POINTS.items()]
+    cases += [(f"DC motor (lti), {name}", MOTOR, POINTS[name]) for name in MOTOR_POINTS]
+    for name, path, sets in cases:
+        cfg = load_config(path, sets)
         r = analyze(cfg, boundary=False)
-        c = simulate_check(cfg, seeds)
+        c = simulate_check(cfg, seeds, jobs=jobs)
         ratio = r["expected_rss"] / c["simulated_rss_median"]
         print(
             f"  {name:55s} predicted {r['expected_rss']:.3e}  simulated {c['simulated_rss_median']:.3e} "
             f"({c['simulated_rss_p25']:.2e} - {c['simulated_rss_p75']:.2e})  ratio {ratio:.3f}"
-            f"  {'ok' if abs(ratio - 1) <= 0.1 else 'MISSED'}"
+            f"  {'ok' if abs(ratio - 1) <= 0.1 else 'MISSED'}",
+            flush=True,
         )
 
 
@@ -120,7 +130,12 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--size", type=int, default=20)
     ap.add_argument("--no-check", action="store_true")
+    ap.add_argument("--check-only", action="store_true", help="only part 3")
+    ap.add_argument("--motor-only", action="store_true", help="part 3 for the DC motor only")
     args = ap.parse_args()
+    if args.check_only or args.motor_only:
+        check(20, args.jobs, args.motor_only)
+        return
     print("one point, CPU per analysis (median, range)")
     for name, sets in POINTS.items():
         cpu = bench_point(sets, args.repeat)
@@ -133,7 +148,7 @@ def main() -> None:
         f"CPU (tree) {spread(cpus, 's', 1.0)}  target <= 10 s: {verdict}"
     )
     if not args.no_check:
-        check(20)
+        check(20, args.jobs)
 
 
 if __name__ == "__main__":
