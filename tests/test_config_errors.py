@@ -67,6 +67,10 @@ def test_a_huge_delay_trace_is_refused_before_it_is_read(tmp_path, capsys):
 def test_a_huge_value_is_cut_in_the_message(tmp_path, capsys):
     """Before: a 200,000-item array was printed whole, a 1.4 MB error line."""
     p = tmp_path / "c.toml"
+    p.write_text("[plant]\ninitial_state = [" + ",".join(["1.0"] * 200_000) + "]\n")
+    err = _one_line(["simulate", str(p)], capsys)
+    assert len(err) < 400 and "characters)" in err and "plant.initial_state" in err
+    # a list of any length is read as weights (an lti plant's); the axis's check names the key
     p.write_text("[controller]\nq = [" + ",".join(["1.0"] * 200_000) + "]\n")
     err = _one_line(["simulate", str(p)], capsys)
-    assert len(err) < 400 and "characters)" in err and "controller.q" in err
+    assert len(err) < 400 and "controller.q" in err

@@ -208,6 +208,9 @@ class LiftedLoop:
         self._packets: dict[int, tuple[FloatArray, int]] = {}
         self._mix_coef: dict[bytes, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = {}
         self._post = self._post_matrix()
+        import scipy.sparse
+
+        self._post_sparse = scipy.sparse.csr_matrix(self._post)  # its rows are mostly shifts
         self._rot_pow = [np.eye(2)]
 
     @staticmethod
@@ -352,9 +355,20 @@ class LiftedLoop:
         m[k:, k + lu :] = np.diag(1.0 - a)
         return m
 
+    def mixed(self, keep: FloatArray, pre: FloatArray) -> FloatArray:
+        """``mix_mean(keep) @ pre`` without the product: the kept rows, and the register's rows
+        mixed row by row."""
+        lu, k = self.L * self.nu, self.kdim
+        a = self._per_input(keep)[:, None]
+        return np.vstack([pre[:k], a * pre[k : k + lu] + (1.0 - a) * pre[k + lu :]])
+
+    def step_from(self, keep: FloatArray, pre: FloatArray) -> FloatArray:
+        """``post @ mix_mean(keep) @ pre`` (n x nb), ``post`` taken as the sparse matrix it is."""
+        return np.asarray(self._post_sparse @ self.mixed(keep, pre))
+
     def step_matrix(self, branch: Branch) -> FloatArray:
         """The mean step matrix (n x nb) of one branch (exact when ``keep`` is 0/1)."""
-        return np.asarray(self._post @ self.mix_mean(branch.keep) @ self.pre(branch.rtt_estimate))
+        return self.step_from(branch.keep, self.pre(branch.rtt_estimate))
 
     def mix_second(self, y: FloatArray, keep: FloatArray) -> FloatArray:
         """E[Mix Y Mix'] for the second moment ``y`` of zeta, with independent-of-Y indicators

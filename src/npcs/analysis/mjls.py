@@ -109,7 +109,7 @@ class _Groups:
         self.pre_z = [_Sandwich(pre[:, : loop.n]) for _, _, _, pre in self.items]
         self.post = _Sandwich(post)
         self.mean = sum(
-            (p * (post @ loop.mix_mean(keep) @ pre) for _, p, keep, pre in self.items),
+            (p * loop.step_from(keep, pre) for _, p, keep, pre in self.items),
             np.zeros((loop.n, loop.nb)),
         )
 
