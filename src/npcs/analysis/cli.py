@@ -228,7 +228,11 @@ def _print(row: dict[str, Any]) -> None:
     scan = row.get("boundary_scan_ticks")
     bound = row["boundary_rtt_ticks"]
     lines = [
-        f"delay margin (continuous)   {_fmt(row['delay_margin_s'])} s  (phase margin {_fmt(row['phase_margin_deg'], '.2f')} deg at {_fmt(row['crossover_rad_s'])} rad/s)",
+        (
+            f"delay margin (continuous)   {_fmt(row['delay_margin_s'])} s  (phase margin {_fmt(row['phase_margin_deg'], '.2f')} deg at {_fmt(row['crossover_rad_s'])} rad/s)"
+            if row["delay_margin_s"] is not None
+            else "delay margin (continuous)   none: several inputs (no single loop), or the loop gain never reaches 1"
+        ),
         "first unstable constant RTT "
         + (f"{bound} ticks" if bound is not None else f"none up to {scan} ticks"),
         f"spectral radius at {row['rtt_ticks']} ticks {_fmt(row['spectral_radius'], '.6f')}",
