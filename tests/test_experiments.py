@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import re
@@ -183,15 +184,20 @@ def test_reproduce_end_to_end(tmp_path: Path) -> None:
     assert p.returncode == 0, p.stderr
     for f in ("report.md", "report.html", "results.parquet", "estimator.png", "predictor.png", "no_predictor.png",
               "delay.png", "bandwidth.png", "margin.png", "loss.png", "features.png", "lambda.png",
-              "estimators.png", "gap.png", "base_config.toml"):  # fmt: skip
+              "estimators.png", "gap.png", "analysis.png", "controllers.png", "base_config.toml"):  # fmt: skip
         assert (out / f).stat().st_size > 0, f
     rows = pq.read_table(out / "results.parquet").to_pylist()
     from npcs.experiments.paper import ARM, BEYOND, EXPERIMENTS
 
-    assert {r["experiment"] for r in rows} == {*EXPERIMENTS, *BEYOND, ARM}
-    for f in ("arm.png", "arm_paths.png", "arm_paths_long.png", "controllers.png", "controllers_arm.png"):
-        assert (out / f).stat().st_size > 0, f
     md = (out / "report.md").read_text()
+    assert "## Analysis beside the simulations" in md and "47 ticks = 376 ms" in md
+    if importlib.util.find_spec("mujoco") is None:  # the arm's runs are left out, and said so
+        assert {r["experiment"] for r in rows} == {*EXPERIMENTS, *BEYOND}
+        assert "MuJoCo" in p.stderr
+        return
+    assert {r["experiment"] for r in rows} == {*EXPERIMENTS, *BEYOND, ARM}
+    for f in ("arm.png", "arm_paths.png", "arm_paths_long.png", "controllers_arm.png"):
+        assert (out / f).stat().st_size > 0, f
     # the controllers section: every controller of the quick plan, the targets judged or "not run"
     section = md.split("## Controllers that follow the path", 1)[1].split("\n## ", 1)[0]
     for label in ("lqr (paper)", "lqr servo", "servo + kalman"):
