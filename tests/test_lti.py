@@ -1,14 +1,11 @@
 """Any linear plant (``plant.kind = "lti"``): its config's errors, the loop against
 python-control at zero delay, the double integrator against the axis's own analysis, and a
-three-state DC motor (examples/dc_motor.toml) through simulate, the real-time nodes and
-analyze."""
+three-state DC motor (examples/dc_motor.toml) through simulate and analyze (its real-time run
+is in test_realtime_loopback.py)."""
 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -151,28 +148,6 @@ def test_analyze_on_the_motor_from_the_command_line(capsys):
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and out["ms_stable"] and out["boundary_rtt_ticks"] > 20
     assert out["spectral_radius"] < 1.0 and "predictor" in out["method"]
-
-
-def test_the_motor_closes_its_loop_over_udp_in_real_time():
-    """The real-time nodes drive the same planner and plant: the loop closes and its RSS is
-    within the loopback tests' factor of 3 of the offline run's."""
-    overrides = ["sim.duration_s=4", "sim.eval_start_s=2"]
-    env = {k: v for k, v in os.environ.items() if k != "NPCS_KEY"}
-    r = subprocess.run(
-        [sys.executable, "-m", "npcs.realtime", "realtime", str(MOTOR), "--json", "--quiet"]
-        + [a for o in overrides for a in ("--set", o)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-    )
-    assert r.returncode == 0, r.stderr
-    m = json.loads(r.stdout)
-    om = simulate(load_config(MOTOR, overrides)).metrics
-    assert m["controller_exit"] == 0 and m["plant_exit"] == 0 and not m["diverged"]
-    assert m["packets_rejected_total"] == 0 and m["n_axes"] == 3
-    assert m["control_packets_sent"] > 0.5 * m["state_packets_sent"]
-    assert m["rss"] <= 3.0 * om["rss"], (m["rss"], om["rss"])
 
 
 def test_the_compiled_engine_refuses_an_lti_plant_in_one_line():

@@ -15,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -293,6 +294,29 @@ def test_a_flood_of_bad_tags_at_both_nodes_is_counted_and_the_loop_stays_closed(
     assert m["rss"] <= RSS_FACTOR * simulate(cfg).metrics["rss"]
 
 
+def _realtime_json(overrides: list[str], config: str | None = None) -> dict:
+    """``npcs realtime --json`` on a loopback (a one-run key): its metrics."""
+    env = {k: v for k, v in os.environ.items() if k != "NPCS_KEY"}
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "npcs.realtime",
+            "realtime",
+            *([config] if config else []),
+            "--json",
+            "--quiet",
+        ]
+        + [a for o in overrides for a in ("--set", o)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
 @pytest.mark.parametrize(
     "controller",
     [
@@ -307,17 +331,7 @@ def test_the_controllers_beyond_the_paper_close_the_loop_in_real_time(controller
     the servo's error to the reference stays within the real-time bound of the offline run's
     (the MPC's depends on its solve time against the tick, which a loaded machine stretches)."""
     overrides = ["sim.duration_s=4", "sim.eval_start_s=2", *controller]
-    env = {k: v for k, v in os.environ.items() if k != "NPCS_KEY"}
-    r = subprocess.run(
-        [sys.executable, "-m", "npcs.realtime", "realtime", "--json"]
-        + [a for o in overrides for a in ("--set", o)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-    )
-    assert r.returncode == 0, r.stderr
-    m = json.loads(r.stdout)
+    m = _realtime_json(overrides)
     om = simulate(load_config(None, overrides)).metrics
     assert m["controller_exit"] == 0 and m["plant_exit"] == 0
     assert m["packets_rejected_total"] == 0 and not m["diverged"]
@@ -329,3 +343,17 @@ def test_the_controllers_beyond_the_paper_close_the_loop_in_real_time(controller
             m["reference_rms_error_m"],
             om["reference_rms_error_m"],
         )
+
+
+def test_a_linear_plant_closes_its_loop_over_udp_in_real_time():
+    """The DC motor of examples/dc_motor.toml (plant.kind = "lti", three rows): the real-time
+    nodes drive the same planner and plant as the offline run, the loop closes and its RSS is
+    within the loopback tests' factor of the offline run's."""
+    motor = str(Path(__file__).resolve().parent.parent / "examples" / "dc_motor.toml")
+    overrides = ["sim.duration_s=4", "sim.eval_start_s=2"]
+    m = _realtime_json(overrides, motor)
+    om = simulate(load_config(motor, overrides)).metrics
+    assert m["controller_exit"] == 0 and m["plant_exit"] == 0 and not m["diverged"]
+    assert m["packets_rejected_total"] == 0 and m["n_axes"] == 3
+    assert m["control_packets_sent"] > 0.5 * m["state_packets_sent"]
+    assert m["rss"] <= RSS_FACTOR * om["rss"], (m["rss"], om["rss"])
