@@ -39,23 +39,28 @@ def _max_delay(cfg, direction: str) -> float:
     return float(d.at_array(np.arange(0.0, cfg.sim.duration_s + 1.0, 0.001)).max())
 
 
+def _realtime_json(overrides: list[str], *args: str) -> dict:
+    """``npcs realtime ARGS --json`` on a loopback (a one-run key): its metrics."""
+    env = {k: v for k, v in os.environ.items() if k != "NPCS_KEY"}
+    r = subprocess.run(
+        [sys.executable, "-m", "npcs.realtime", "realtime", *args, "--json", "--quiet"]
+        + [a for o in overrides for a in ("--set", o)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
 def test_loopback_run_from_the_command_line_matches_offline(tmp_path):
     """``npcs realtime --json --out``: the offline metrics plus the real-time ones, the offline
     trace columns, and a loop that performs like the offline one."""
     overrides = ["sim.duration_s=3", "sim.eval_start_s=1"]
     cfg = load_config(None, overrides)
-    env = {k: v for k, v in os.environ.items() if k != "NPCS_KEY"}
     out = tmp_path / "rt"
-    r = subprocess.run(
-        [sys.executable, "-m", "npcs.realtime", "realtime", "--json", "--out", str(out)]
-        + [a for o in overrides for a in ("--set", o)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=90,
-    )
-    assert r.returncode == 0, r.stderr
-    m = json.loads(r.stdout)
+    m = _realtime_json(overrides, "--out", str(out))
     offline = simulate(cfg)
     om = offline.metrics
     # every key of `npcs simulate --json`, and the real-time ones
@@ -292,29 +297,6 @@ def test_a_flood_of_bad_tags_at_both_nodes_is_counted_and_the_loop_stays_closed(
     assert m["watchdog_trips"] == 0, m["brake_episodes"]
     assert m["clamped_ticks"] == 0
     assert m["rss"] <= RSS_FACTOR * simulate(cfg).metrics["rss"]
-
-
-def _realtime_json(overrides: list[str], config: str | None = None) -> dict:
-    """``npcs realtime --json`` on a loopback (a one-run key): its metrics."""
-    env = {k: v for k, v in os.environ.items() if k != "NPCS_KEY"}
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "npcs.realtime",
-            "realtime",
-            *([config] if config else []),
-            "--json",
-            "--quiet",
-        ]
-        + [a for o in overrides for a in ("--set", o)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-    )
-    assert r.returncode == 0, r.stderr
-    return json.loads(r.stdout)
 
 
 @pytest.mark.parametrize(
