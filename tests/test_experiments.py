@@ -192,8 +192,10 @@ def test_reproduce_end_to_end(tmp_path: Path) -> None:
     md = (out / "report.md").read_text()
     assert "## Analysis beside the simulations" in md and "47 ticks = 376 ms" in md
     if importlib.util.find_spec("mujoco") is None:  # the arm's runs are left out, and said so
-        assert {r["experiment"] for r in rows} == {*EXPERIMENTS, *BEYOND}
-        assert "MuJoCo" in p.stderr
+        from npcs.experiments.paper import QUICK, paper_plan
+
+        assert {r["experiment"] for r in rows} == {s.experiment for s in paper_plan(QUICK, arm=False)}
+        assert ARM not in {r["experiment"] for r in rows} and "MuJoCo" in p.stderr
         return
     assert {r["experiment"] for r in rows} == {*EXPERIMENTS, *BEYOND, ARM}
     for f in ("arm.png", "arm_paths.png", "arm_paths_long.png", "controllers_arm.png"):

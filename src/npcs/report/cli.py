@@ -82,6 +82,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     base_cfg = load_config(args.config, args.overrides)  # validates the base before anything runs
     out: Path = args.out
     ensure_out_dir(out)  # before any notice: a bad --out is the one line the user sees
+    if args.realtime:
+        _check_testbed(base_cfg)  # likewise a testbed that cannot run
     import importlib.util
 
     arm = importlib.util.find_spec("mujoco") is not None and not args.no_arm
@@ -95,7 +97,6 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     if args.realtime:
         from ..experiments.paper import RT_FULL, RT_QUICK, realtime_plan
 
-        _check_testbed(base_cfg)
         rt_specs = realtime_plan(
             RT_QUICK if args.quick else RT_FULL, config_path=args.config, overrides=args.overrides
         )
