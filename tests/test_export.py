@@ -109,3 +109,14 @@ def test_cli_export_and_its_errors(tmp_path: Path, capsys: pytest.CaptureFixture
     assert main(["export", "--mcap", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "not a run directory" in err and "Traceback" not in err
+
+
+def test_an_lti_run_is_refused_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A linear plant's rows are not joints or a TCP: one line saying where its data is."""
+    from npcs.cli import main
+
+    run = _run(tmp_path, "plant.kind=lti")
+    assert main(["export", "--mcap", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "plant.kind 'lti'" in err and "trace.parquet" in err and len(err.strip().splitlines()) == 1
+    assert not (run / "bag").exists()

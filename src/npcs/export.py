@@ -90,6 +90,11 @@ def export_mcap(run_dir: str | Path, out: str | Path | None = None, *, force: bo
         raise UsageError("--mcap needs rosbags (pip install 'npcs[ros]')") from None
     run = Path(run_dir)
     cfg, trace = _read_run(run)
+    if cfg.plant.kind == "lti":
+        raise UsageError(
+            f"{run}: plant.kind 'lti': the bag's topics (joints, TCP poses) are the axis's and the arm's; "
+            "read the run's trace.parquet (or RunResult.to_pandas()) instead"
+        )
     bag = run / "bag" if out is None else Path(out)
     if bag.exists():
         if not force:
