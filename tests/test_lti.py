@@ -154,3 +154,34 @@ def test_the_compiled_engine_refuses_an_lti_plant_in_one_line():
     cfg = load_config(MOTOR, ["sim.engine=compiled"])
     with pytest.raises(ConfigError, match="compiled"):
         simulate(cfg)
+
+
+def test_two_inputs_analysed_together_are_the_sum_of_each_alone():
+    """Two decoupled double integrators with one input each, under one network: the expected
+    RSS of the pair is the sum of each alone (the first follows the sine, the second only its
+    noise: the reference is on the first output) -- the registers of two inputs per tick
+    against two analyses of one input."""
+    net = [
+        *constant_rtt(31),
+        *(f"network.{c}.loss.{k}" for c in ("forward", "feedback") for k in ("kind=bernoulli", "rate=0.25")),
+    ]
+    pair = load_config(
+        None,
+        [
+            "plant.kind=lti",
+            "plant.lti.a=[[0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]]",
+            "plant.lti.b=[[0, 0], [1, 0], [0, 0], [0, 1]]",
+            "plant.noise_std=[0.001, 0.001, 0.001, 0.001]",
+            "controller.q=[1, 0.5, 1, 0.5]",
+            "controller.r=[0.1, 0.1]",
+            *net,
+        ],
+    )
+    first = load_config(None, [*DOUBLE_INTEGRATOR, *net])
+    second = load_config(None, [*DOUBLE_INTEGRATOR, *net, "reference.amplitude_m=0"])
+    both, one, other = (analyze(c, boundary=False) for c in (pair, first, second))
+    assert both["ms_stable"] and one["ms_stable"] and other["ms_stable"]
+    assert both["delay_margin_s"] is None  # two inputs: no single loop to break
+    assert both["expected_rss"] == pytest.approx(one["expected_rss"] + other["expected_rss"], rel=1e-6)
+    assert both["expected_cost"] == pytest.approx(one["expected_cost"] + other["expected_cost"], rel=1e-6)
+    assert both["spectral_radius"] == pytest.approx(one["spectral_radius"], rel=1e-9)
