@@ -52,6 +52,8 @@ def constant_rtt(d: int) -> list[str]:
         (["plant.kind=lti", "controller.use_estimator=true"], "estimator"),
         (["plant.kind=lti", "controller.tracking=servo"], "tracking"),
         (["controller.q=[1, 2, 3]"], "controller.q"),
+        (["plant.kind=lti", "plant.initial_state=[1, 0]"], "plant.lti.initial_state"),
+        (["plant.lti.b=[[0], [2]]"], "plant.lti"),
         (["plant.kind=lti", "plant.lti.a=[[0, 1], [0, 0]]", "plant.lti.c=[[0, 1], [1, 0]]"], "zero at s = 0"),
     ],
 )  # fmt: skip

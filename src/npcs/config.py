@@ -362,6 +362,12 @@ class PlantConfig(_Model):
 
     @model_validator(mode="after")
     def _noise_per_output(self) -> PlantConfig:
+        if self.kind == "lti" and self.initial_state != (0.0, 0.0):
+            raise _KeyError("initial_state", "is the axis's; an lti plant's is plant.lti.initial_state")
+        if self.kind != "lti" and self.lti != LtiConfig():
+            raise _KeyError(
+                "lti", f"set, but plant.kind {self.kind!r} does not use it (plant.kind = 'lti' does)"
+            )
         want = self.lti.n_outputs if self.kind == "lti" else 2
         if len(self.noise_std) != want:
             what = "one per output of plant.lti" if self.kind == "lti" else "position and velocity"
