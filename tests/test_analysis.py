@@ -16,6 +16,7 @@ from npcs.analysis.lifted import Branch, LiftedLoop, LoopSpec
 from npcs.analysis.mjls import stationary_moments
 from npcs.cli import main
 from npcs.control.lqr import axis_delay_margin, axis_lqr_gain
+from oracles import delayed_loop_radius
 
 T = 0.008
 GAIN = axis_lqr_gain((1.0, 0.5), 0.1)
@@ -37,25 +38,12 @@ def loss(kind: str, rate: float, *extra: str) -> list[str]:
     ]
 
 
-def compact_radius(d: int) -> float:
-    """x[k+1] = Phi x[k] - Gamma K x[k-d] over d + 1 stacked states (test_stability's oracle)."""
-    phi = np.array([[1.0, T], [0.0, 1.0]])
-    gamma = np.array([0.5 * T * T, T])
-    n = 2 * (d + 1)
-    a = np.zeros((n, n))
-    a[0:2, 0:2] = phi
-    a[0:2, 2 * d : 2 * d + 2] -= np.outer(gamma, GAIN)
-    for i in range(1, d + 1):
-        a[2 * i : 2 * i + 2, 2 * (i - 1) : 2 * i] = np.eye(2)
-    return float(np.max(np.abs(np.linalg.eigvals(a))))
-
-
 @pytest.mark.parametrize("mode", ["paper", "delayed_lqr"])
 def test_boundary_without_predictor_is_46_stable_47_unstable(mode: str) -> None:
     spec = LoopSpec(T, (float(GAIN[0]), float(GAIN[1])), mode=mode)  # type: ignore[arg-type]
     radii = {d: constant_rtt_radius(spec, d) for d in (0, 10, 45, 46, 47, 48)}
     for d, r in radii.items():
-        assert r == pytest.approx(compact_radius(d), abs=1e-9)
+        assert r == pytest.approx(delayed_loop_radius(d), abs=1e-9)
     assert radii[46] < 1.0 < radii[47]
     assert boundary_rtt_ticks(spec) == 47
 

@@ -15,26 +15,14 @@ import pytest
 
 from npcs import load_config, simulate
 from npcs.control.lqr import axis_lqr_gain
-from npcs.model import linear_model
+from oracles import delayed_loop_radius
 
 T = 0.008
 GAIN = axis_lqr_gain((1.0, 0.5), 0.1)
 
 
-def lifted_spectral_radius(d: int) -> float:
-    """Spectral radius of x[k+1] = Phi x[k] - Gamma K x[k-d], lifted over d + 1 states."""
-    phi, gamma = linear_model(np.array([1.0, 0.0, 0.0]), T)
-    n = 2 * (d + 1)
-    a = np.zeros((n, n))
-    a[0:2, 0:2] = phi
-    a[0:2, 2 * d : 2 * d + 2] -= np.outer(gamma, GAIN)
-    for i in range(1, d + 1):
-        a[2 * i : 2 * i + 2, 2 * (i - 1) : 2 * i] = np.eye(2)
-    return float(np.max(np.abs(np.linalg.eigvals(a))))
-
-
 def test_analytic_boundary_is_46_ticks() -> None:
-    radii = {d: lifted_spectral_radius(d) for d in (45, 46, 47, 48)}
+    radii = {d: delayed_loop_radius(d) for d in (45, 46, 47, 48)}
     assert radii[45] < radii[46] < 1.0 < radii[47] < radii[48]
 
 
@@ -67,7 +55,7 @@ def test_unstable_metric_finds_the_boundary_without_clamp(d: int, reading: str) 
     m = _run(d, limit=1e30, x0=1e-5, reading=reading)
     assert round(m["mean_rtt_s"] / T) == d  # type: ignore[operator]
     assert m["clamped_ticks"] == 0
-    assert m["unstable"] == (lifted_spectral_radius(d) > 1.0), m["unstable_reason"]
+    assert m["unstable"] == (delayed_loop_radius(d) > 1.0), m["unstable_reason"]
     if m["unstable"] and not m["diverged"]:
         assert m["unstable_reason"] == "growing"
 
@@ -77,7 +65,7 @@ def test_unstable_metric_sees_the_limit_cycle_the_clamp_holds(d: int) -> None:
     # the clamp keeps the unstable loop bounded (a limit cycle), far from the divergence bound
     m = _run(d, limit=0.05, x0=0.05, reading="delayed_lqr")
     assert not m["diverged"]
-    assert m["unstable"] == (lifted_spectral_radius(d) > 1.0)
+    assert m["unstable"] == (delayed_loop_radius(d) > 1.0)
     if m["unstable"]:
         assert m["unstable_reason"] == "saturated oscillation" and m["clamped_ticks"] > 0  # type: ignore[operator]
 

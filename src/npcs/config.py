@@ -361,7 +361,7 @@ class PlantConfig(_Model):
     lti: LtiConfig = LtiConfig()
 
     @model_validator(mode="after")
-    def _noise_per_output(self) -> PlantConfig:
+    def _fits_kind(self) -> PlantConfig:
         if self.kind == "lti" and self.initial_state != (0.0, 0.0):
             raise _KeyError("initial_state", "is the axis's; an lti plant's is plant.lti.initial_state")
         if self.kind != "lti" and self.lti != LtiConfig():
@@ -760,16 +760,23 @@ class Config(_Model):
 
     @model_validator(mode="before")
     @classmethod
+    def _lti_has_no_estimator(cls, data: Any) -> Any:
+        """An lti plant's model is known: its estimator is off unless asked for (and then the
+        check below says why it cannot be)."""
+        plant = data.get("plant") if isinstance(data, dict) else None
+        if not isinstance(plant, dict) or plant.get("kind") != "lti":
+            return data
+        ctl = data.get("controller", {})
+        if isinstance(ctl, dict) and "use_estimator" not in ctl:
+            return {**data, "controller": {**ctl, "use_estimator": False}}
+        return data
+
+    @model_validator(mode="before")
+    @classmethod
     def _path_of_the_arm(cls, data: Any) -> Any:
         """On an arm, the reference's centre and amplitude default to the model's (in front of
         it, inside its workspace)."""
         plant = data.get("plant") if isinstance(data, dict) else None
-        if isinstance(plant, dict) and plant.get("kind") == "lti":
-            # the lti plant has no estimator: off unless asked for (then the check says why)
-            ctl = data.get("controller", {})
-            if isinstance(ctl, dict) and "use_estimator" not in ctl:
-                return {**data, "controller": {**ctl, "use_estimator": False}}
-            return data
         if not isinstance(plant, dict) or plant.get("kind") not in ("ur5", "ur5_rtde"):
             return data
         ur = plant.get("ur")
@@ -809,14 +816,10 @@ class Config(_Model):
             if not isinstance(ctl.r, float | int):
                 raise _KeyError("controller.r", f"needs one number for plant.kind {self.plant.kind!r}")
             return self
-        import numpy as np
+        from .lti import LtiModel, check_weights
 
-        from .lti import check_weights, steady_state
-
-        lti = self.plant.lti
-        check_weights(lti, ctl.q, ctl.r)
-        c = np.eye(lti.n_states) if lti.c is None else np.array(lti.c, dtype=float)
-        steady_state(np.array(lti.a, dtype=float), np.array(lti.b, dtype=float), c)
+        check_weights(self.plant.lti, ctl.q, ctl.r)
+        LtiModel.from_config(self.plant.lti, self.sim.time_step_s)  # its steady state, or why none
         bad = []
         if ctl.kind != "lqr" or ctl.tracking != "paper" or ctl.state_filter != "none":
             bad.append("controller.kind = 'lqr', tracking = 'paper', state_filter = 'none'")

@@ -14,6 +14,7 @@ measurement's second column is zero), and input ``i``. Rows past ``m`` carry no 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -101,6 +102,13 @@ class LtiModel:
 
     @classmethod
     def build(cls, a: Any, b: Any, c: Any, dt: float) -> LtiModel:
+        """The model of ``(A, B, C)`` sampled at ``dt``; built once per distinct plant and
+        shared (read-only arrays): the plants, the reference, the controllers and the
+        analysis of a run all take it from here."""
+        return _model(_frozen(a), _frozen(b), None if c is None else _frozen(c), float(dt))
+
+    @classmethod
+    def _compute(cls, a: Any, b: Any, c: Any, dt: float) -> LtiModel:
         import scipy.linalg
 
         a = np.array(a, dtype=float)
@@ -112,12 +120,25 @@ class LtiModel:
         big[:n, n:] = b
         e = scipy.linalg.expm(big * dt)
         nx, nu = steady_state(a, b, c)
-        return cls(a, b, c, float(dt), e[:n, :n].copy(), e[:n, n:].copy(), np.linalg.pinv(c), nx, nu)
+        arrays = (a, b, c, e[:n, :n].copy(), e[:n, n:].copy(), np.linalg.pinv(c), nx, nu)
+        for arr in arrays:
+            arr.setflags(write=False)
+        a, b, c, phi, gamma, c_pinv, nx, nu = arrays
+        return cls(a, b, c, float(dt), phi, gamma, c_pinv, nx, nu)
 
     @classmethod
     def from_config(cls, lti: Any, dt: float) -> LtiModel:
         """From a ``plant.lti`` config (its ``a``, ``b``, ``c``)."""
         return cls.build(lti.a, lti.b, lti.c, dt)
+
+
+def _frozen(m: Any) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(v) for v in row) for row in np.atleast_2d(np.asarray(m, dtype=float)))
+
+
+@functools.lru_cache(maxsize=64)
+def _model(a: Any, b: Any, c: Any, dt: float) -> LtiModel:
+    return LtiModel._compute(a, b, c, dt)
 
 
 def steady_state(a: FloatArray, b: FloatArray, c: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -12,8 +12,10 @@ old states, the window's place, the inputs sent, the non-finite check.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,7 +25,7 @@ from ..lti import LtiModel, weight_matrix
 from ..rules import ReferenceWindow
 from .lqr import DelayMargin, lqr_gain
 
-__all__ = ["LtiDesign", "LtiPlanner", "lti_delay_margin"]
+__all__ = ["LtiDesign", "LtiPlanner", "lti_delay_margin", "lti_design"]
 
 FloatArray = NDArray[np.float64]
 
@@ -45,15 +47,30 @@ class LtiDesign:
 
     @classmethod
     def from_config(cls, cfg: Config) -> LtiDesign:
-        model = LtiModel.from_config(cfg.plant.lti, cfg.sim.time_step_s)
-        q = weight_matrix(cfg.controller.q, model.n, "controller.q", definite=False)
-        r = weight_matrix(cfg.controller.r, model.m, "controller.r", definite=True)
-        with np.errstate(all="ignore"):
-            try:
-                gain = lqr_gain(model.a, model.b, q, r)
-            except (np.linalg.LinAlgError, ValueError):
-                gain = np.full((model.m, model.n), math.nan)
-        return cls(model, np.atleast_2d(gain), q, r)
+        """The design of a run's lti plant; solved once per distinct plant, weights and sample
+        time, and shared (read-only arrays) by the run's controllers and its analysis."""
+        ctl = cfg.controller
+        return _design(cfg.plant.lti, ctl.q, ctl.r, cfg.sim.time_step_s)
+
+
+def lti_design(cfg: Config) -> LtiDesign | None:
+    """The run's :class:`LtiDesign` for an lti plant, None for every other plant."""
+    return LtiDesign.from_config(cfg) if cfg.plant.kind == "lti" else None
+
+
+@functools.lru_cache(maxsize=64)
+def _design(lti: Any, q: Any, r: Any, dt: float) -> LtiDesign:
+    model = LtiModel.from_config(lti, dt)
+    qm = weight_matrix(q, model.n, "controller.q", definite=False)
+    rm = weight_matrix(r, model.m, "controller.r", definite=True)
+    with np.errstate(all="ignore"):
+        try:
+            gain = np.atleast_2d(lqr_gain(model.a, model.b, qm, rm))
+        except (np.linalg.LinAlgError, ValueError):
+            gain = np.full((model.m, model.n), math.nan)
+    for arr in (qm, rm, gain):
+        arr.setflags(write=False)
+    return LtiDesign(model, gain, qm, rm)
 
 
 class LtiPlanner:

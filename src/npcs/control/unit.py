@@ -20,7 +20,7 @@ from ..config import Config, ConfigError, ControllerConfig
 from ..network.wire import ControlPacket, StatePacket
 from ..rules import ControllerCore, IdealLaw, ReferenceWindow
 from .lqr import axis_lqr_gain
-from .lti import LtiDesign, LtiPlanner
+from .lti import LtiDesign, LtiPlanner, lti_design
 
 __all__ = ["UNIT_COUNTERS", "ControlUnit", "ideal_law", "law_gain", "run_gain"]
 
@@ -58,12 +58,7 @@ def law_gain(cfg: ControllerConfig, time_step: float, lti: LtiDesign | None = No
 
 def run_gain(cfg: Config) -> FloatArray:
     """The law's gain of a run's config (:func:`law_gain`; an lti plant's K)."""
-    lti = None
-    if cfg.plant.kind == "lti":
-        from .lti import LtiDesign
-
-        lti = LtiDesign.from_config(cfg)
-    return law_gain(cfg.controller, cfg.sim.time_step_s, lti)
+    return law_gain(cfg.controller, cfg.sim.time_step_s, lti_design(cfg))
 
 
 class ControlUnit(ControllerCore):
@@ -126,7 +121,7 @@ class ControlUnit(ControllerCore):
         super().__init__(
             n_axes,
             time_step=time_step,
-            gain=gain if lti is None else np.zeros(2),
+            gain=gain if lti is None else np.zeros(2),  # the lti planner holds its own K
             horizon=cfg.horizon,
             delay_margin=cfg.delay_margin,
             use_predictor=cfg.use_predictor,
@@ -156,11 +151,6 @@ class ControlUnit(ControllerCore):
     def from_config(cls, cfg: Config, *, reference: ReferenceWindow, immediate: bool = False) -> ControlUnit:
         """The control unit of a run's config (its plant's limit and noise; on the arm the MPC's
         limits default to its workspace box and, per axis, its TCP speed over sqrt 3)."""
-        lti = None
-        if cfg.plant.kind == "lti":
-            from .lti import LtiDesign
-
-            lti = LtiDesign.from_config(cfg)
         return cls(
             cfg.controller,
             time_step=cfg.sim.time_step_s,
@@ -169,7 +159,7 @@ class ControlUnit(ControllerCore):
             noise_std=(cfg.plant.noise_std[0], cfg.plant.noise_std[1]),
             immediate=immediate,
             mpc_limits=_arm_limits(cfg) if cfg.controller.kind == "mpc" else None,
-            lti=lti,
+            lti=lti_design(cfg),
         )
 
     @property
@@ -220,4 +210,4 @@ def ideal_law(cfg: Config, reference: ReferenceWindow, n_axes: int) -> IdealLaw:
     if paper_law(cfg.controller) and cfg.plant.kind != "lti":
         return IdealLaw(n_axes, axis_lqr_gain(cfg.controller.axis_q, cfg.controller.axis_r), limit)
     unit = ControlUnit.from_config(cfg, reference=reference, immediate=True)
-    return IdealLaw(n_axes, np.ravel(unit.gain)[:2] if cfg.plant.kind != "lti" else np.zeros(2), limit, unit)
+    return IdealLaw(n_axes, np.zeros(2), limit, unit)  # the unit's own law: the paper's gain is unused

@@ -12,12 +12,36 @@ from ..rules import AxisState, axis_coefficients
 from ..seeding import stream
 from .base import Plant
 
-__all__ = ["AxisPlant", "AxisTables", "make_axis_plants", "CHUNK_TICKS"]
+__all__ = ["AxisPlant", "AxisTables", "SensorNoise", "make_axis_plants", "CHUNK_TICKS"]
 
 FloatArray = NDArray[np.float64]
 
 CHUNK_TICKS = 4096
 """Ticks of parameters, noise and step coefficients made at a time."""
+
+
+class SensorNoise:
+    """The sensor noise by tick, ``width`` values a tick (``plant.noise_std`` one std each),
+    from the run's seed, made chunk by chunk and read in order: the values do not depend on
+    the chunk size. A run's networked and ideal plants share it."""
+
+    def __init__(self, cfg: Config, width: int, chunk: int = CHUNK_TICKS) -> None:
+        self.std = np.asarray(cfg.plant.noise_std, dtype=float)
+        self._rng = stream(cfg.sim.seed, "noise")
+        self.width, self.chunk = width, max(int(chunk), 1)
+        self.base = self.end = 0
+        self.values = np.zeros((0, width))
+
+    def block(self, k0: int, k1: int) -> FloatArray:
+        """The noise (k1 - k0, width) of ticks ``k0 .. k1 - 1``; ``k0`` must be where the
+        previous chunk ended (or inside the current one)."""
+        if not (self.base <= k0 and k1 <= self.end):
+            if k0 != self.end:
+                raise ValueError(f"the sensor noise is read in order: asked for tick {k0} after {self.end}")
+            n = max(k1 - k0, self.chunk)
+            self.values = np.ascontiguousarray(self._rng.standard_normal((n, self.width)) * self.std)
+            self.base, self.end = k0, k0 + n
+        return self.values[k0 - self.base : k1 - self.base]
 
 
 class AxisTables:
@@ -31,9 +55,8 @@ class AxisTables:
     def __init__(self, cfg: Config, chunk: int = CHUNK_TICKS) -> None:
         self.time_step = cfg.sim.time_step_s
         self.variation = cfg.plant.variation
-        self.noise_std = np.asarray(cfg.plant.noise_std, dtype=float)
-        self._noise_rng = stream(cfg.sim.seed, "noise")
         self.chunk = max(int(chunk), 1)
+        self._noise = SensorNoise(cfg, 2, self.chunk)
         self.base = 0
         self.end = 0
         self.theta = np.zeros((0, 3))
@@ -49,7 +72,7 @@ class AxisTables:
             n = max(k1 - k0, self.chunk)
             t_mid = (np.arange(k0, k0 + n) + 0.5) * self.time_step
             self.theta = np.ascontiguousarray(theta_schedule(self.variation, t_mid))
-            self.noise = np.ascontiguousarray(self._noise_rng.standard_normal((n, 2)) * self.noise_std)
+            self.noise = self._noise.block(k0, k0 + n)
             self.coef = np.ascontiguousarray(axis_coefficients(self.theta, self.time_step))
             self.base, self.end = k0, k0 + n
         i, j = k0 - self.base, k1 - self.base
