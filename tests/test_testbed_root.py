@@ -156,10 +156,14 @@ def _probe(tb: Testbed, seconds: float) -> dict:
 
 
 def _steady_probe(tb: Testbed, seconds: float, key: str) -> dict:
-    """A probe, taken again once when a direction's mean ``key`` delay is off by more than the
-    bound: a stall of the shared VM lasts seconds and passes, a fault of the emulator stays."""
+    """A probe, taken again once when a direction's mean or 99th percentile of the ``key``
+    delay is off by more than its bound: a stall of the shared VM lasts seconds and passes, a
+    fault of the emulator stays (one CI run had a p99 of 5.4 ms against 5 ms with every mean
+    well inside)."""
     s = _probe(tb, seconds)
-    if any(s[d][key]["mean"] >= MEAN_TARGET for d in ("feedback", "forward")):
+    if any(
+        s[d][key]["mean"] >= MEAN_TARGET or s[d][key]["p99"] >= P99_TARGET for d in ("feedback", "forward")
+    ):
         s = _probe(tb, seconds)
     return s
 
