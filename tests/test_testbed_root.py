@@ -155,52 +155,90 @@ def _probe(tb: Testbed, seconds: float) -> dict:
     return summarise(pr, emu) | {"emulator": emu}
 
 
-def _steady_probe(tb: Testbed, seconds: float, key: str) -> dict:
-    """A probe, taken again once when a direction's mean or 99th percentile of the ``key``
-    delay is off by more than its bound: a stall of the shared VM lasts seconds and passes, a
-    fault of the emulator stays (one CI run had a p99 of 5.4 ms against 5 ms with every mean
-    well inside)."""
-    s = _probe(tb, seconds)
-    if any(
-        s[d][key]["mean"] >= MEAN_TARGET or s[d][key]["p99"] >= P99_TARGET for d in ("feedback", "forward")
-    ):
-        s = _probe(tb, seconds)
-    return s
+def _paired_probe(tb: Testbed, seconds: float, key: str, *overrides: str) -> tuple[dict, dict]:
+    """Two probes of the same path, the link's delay first at 0 and then as configured: the
+    first is this run's baseline of what the host's own path adds (veth, TUN, wake-ups), so
+    what the emulator adds is held against it, not against a figure of some other machine.
+    A slow spell of the shared VM's host that slows its path (one CI run had every packet
+    about 2.5 ms late for half a minute, the retake too) moves both; a fault of the emulator (a wrong delay, a
+    late or early release, a queueing error) moves only the second. Taken again once when a
+    direction is off by more than its bound: a spell that starts between the two passes."""
+
+    def once() -> tuple[dict, dict]:
+        _configure(
+            tb,
+            *overrides,
+            "testbed.forward.delay.base_s=0",
+            "testbed.feedback.delay.base_s=0",
+        )
+        base = _probe(tb, seconds)
+        _configure(tb, *overrides)
+        return base, _probe(tb, seconds)
+
+    base, s = once()
+    if _off(base, s, key):
+        base, s = once()
+    return base, s
+
+
+def _off(base: dict, s: dict, key: str) -> list[str]:
+    """The directions whose ``key`` delay, against the baseline's, is off by more than a bound."""
+    return [
+        d
+        for d in ("feedback", "forward")
+        if abs(s[d][key]["mean"] - base[d][key]["mean"]) >= MEAN_TARGET
+        or s[d][key]["p99"] - base[d][key]["p99"] >= P99_TARGET
+    ]
+
+
+# The host's own path, whatever its spell, stays below this [s]: slower is a fault (the
+# emulator's loop stuck, packets taking a detour), not a busy machine.
+HOST_PATH_LIMIT = 20e-3
 
 
 def test_added_delay_without_cross_traffic(testbed: Testbed) -> None:
-    _configure(testbed, "testbed.cross.load=0")
-    s = _steady_probe(testbed, 3.0, "added_s")
+    base, s = _paired_probe(testbed, 3.0, "added_s", "testbed.cross.load=0")
     for name in ("feedback", "forward"):
-        d = s[name]
-        assert d["lost"] == 0
-        assert d["one_way_s"]["mean"] == pytest.approx(0.125, abs=MEAN_TARGET)
-        assert d["added_s"]["mean"] < MEAN_TARGET, d
-        assert d["added_s"]["p99"] < P99_TARGET, d
+        d, b = s[name], base[name]
+        assert d["lost"] == 0 and b["lost"] == 0
+        assert b["added_s"]["mean"] < HOST_PATH_LIMIT, b
+        # what the emulator adds is the configured 125 ms, to within the bound of the baseline
+        assert d["one_way_s"]["mean"] - b["one_way_s"]["mean"] == pytest.approx(0.125, abs=MEAN_TARGET), (
+            d,
+            b,
+        )
+        assert d["added_s"]["p99"] - b["added_s"]["p99"] < P99_TARGET, (d, b)
         assert d["added_s"]["p50"] > 0  # the kernel's hops take time; nothing arrives early
 
 
 @needs_cross
 def test_added_delay_with_cross_traffic(testbed: Testbed, tmp_path: Path) -> None:
     """With 40 % cross load both ways the emulator still keeps its time: what the delay
-    function and the queue do not explain stays within the targets."""
+    function and the queue do not explain stays within the targets of the same path just
+    before, without the cross traffic (the baseline; changing the delay under a running TCP
+    flow would upset the flow, so the baseline is taken before it starts)."""
     cfg = load_config(None, ["testbed.cross.load=0.4"])
     _configure(testbed, "testbed.cross.load=0.4")
+    base = _probe(testbed, 4.0)
     with CrossTraffic(testbed, cfg.testbed, duration_s=13.0, log_dir=tmp_path) as ct:  # room for a retake
         time.sleep(2.5)
-        s = _steady_probe(testbed, 4.0, "unmodelled_s")
+        s = _probe(testbed, 4.0)
+        if _off(base, s, "unmodelled_s"):
+            s = _probe(testbed, 4.0)
         assert ct.procs
     for name in ("feedback", "forward"):
-        d, emu = s[name], s["emulator"]["directions"][name]
-        assert d["unmodelled_s"]["mean"] < MEAN_TARGET, d
-        assert d["unmodelled_s"]["p99"] < P99_TARGET, d
+        d, b = s[name], base[name]
+        emu, emu_b = s["emulator"]["directions"][name], base["emulator"]["directions"][name]
+        assert b["unmodelled_s"]["mean"] < HOST_PATH_LIMIT, b
+        assert abs(d["unmodelled_s"]["mean"] - b["unmodelled_s"]["mean"]) < MEAN_TARGET, (d, b)
+        assert d["unmodelled_s"]["p99"] - b["unmodelled_s"]["p99"] < P99_TARGET, (d, b)
         # the queueing the emulated link imposes is real, and small at this load
-        assert d["added_s"]["mean"] < 3 * MEAN_TARGET, d
+        assert d["added_s"]["mean"] - b["unmodelled_s"]["mean"] < 3 * MEAN_TARGET, (d, b)
         cross = emu["cross_tcp"]["throughput_bps"] + emu["cross_udp"]["throughput_bps"]
         assert 0.5 * 10e6 < cross < 1.7 * 10e6, emu
         assert emu["cross_tcp"]["throughput_bps"] > 0.7 * 5e6
         # the emulator's own release lateness is one part of the unmodelled delay: same bound
-        assert emu["lateness_s"]["p99"] < P99_TARGET, emu["lateness_s"]
+        assert emu["lateness_s"]["p99"] - emu_b["lateness_s"]["p99"] < P99_TARGET, (emu["lateness_s"], emu_b)
     assert _leftovers_of(ct) == []
 
 
