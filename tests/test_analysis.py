@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from npcs import load_config
-from npcs.analysis import analyze, boundary_rtt_ticks, constant_rtt_radius, simulate_check
+from npcs.analysis import analyze, boundary_rtt_ticks, constant_rtt_radius, mjls, simulate_check
 from npcs.analysis.core import _point, network_modes
 from npcs.analysis.lifted import Branch, LiftedLoop, LoopSpec
-from npcs.analysis.mjls import stationary_moments
+from npcs.analysis.mjls import ms_spectral_radius, stationary_moments
 from npcs.cli import main
 from npcs.control.lqr import axis_delay_margin, axis_lqr_gain
 from oracles import delayed_loop_radius
@@ -168,6 +168,34 @@ def test_mean_square_instability_beyond_the_boundary() -> None:
     assert out["expected_rss"] == float("inf")
     stable = analyze(load_config(None, [*EXACT, "controller.use_predictor=false", *constant_rtt(46)]))
     assert stable["ms_stable"] is True and np.isfinite(stable["expected_rss"])
+
+
+@pytest.mark.parametrize(
+    "network,ticks",
+    [(loss("bernoulli", 0.1), (20, 47)), (loss("gilbert", 0.5, "mean_burst=8"), (8, 38))],
+    ids=["bernoulli", "gilbert-elliott"],
+)
+def test_the_stability_certificate_never_claims_an_unstable_loop(
+    network: list[str], ticks: tuple[int, ...]
+) -> None:
+    """The rough solve's Lyapunov certificate, which spares the tight probe, held against the
+    spectral radius of T (ARPACK) on both sides of the boundary without predictor: it never
+    proves an unstable loop, it does prove the stable one well inside, and the verdict of the
+    moments is the spectral radius's either way."""
+    proved = {}
+    for d in ticks:
+        cfg = load_config(None, [*EXACT, "controller.use_predictor=false", *constant_rtt(d), *network])
+        pt = _point(cfg)
+        est_max = max(e for e, _ in pt.rtt.estimates(8))
+        loop = LiftedLoop(pt.spec, LiftedLoop.needed_length(pt.spec, pt.rtt.max_rtt, est_max))
+        modes = network_modes(loop, pt.rtt, pt.feedback, pt.forward)
+        radius = ms_spectral_radius(loop, modes)
+        solver = mjls._Solver(loop, [mjls._Groups(loop, b) for b in modes.branches], modes, 1e-9, 10)
+        proved[d] = mjls._certified_stable(solver, loop.networked_index)
+        if radius >= 1.0:
+            assert not proved[d], (d, radius)
+        assert stationary_moments(loop, modes).ms_stable == (radius < 1.0), (d, radius)
+    assert proved[ticks[0]] and not proved[ticks[1]]
 
 
 @pytest.mark.parametrize(

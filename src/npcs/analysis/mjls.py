@@ -219,13 +219,15 @@ def stationary_moments(
 
     solver = _Solver(loop, groups, modes, tol, maxiter)
     probe = np.concatenate([pi[j] * np.eye(n).ravel() for j in range(nm)])
-    try:
-        # only the sign of its smallest eigenvalue matters: a looser tolerance
-        s_probe = solver.solve(probe, tol=max(tol, 1e-6)).sum(axis=0)
-        keep = loop.networked_index
-        ms_stable = bool(np.linalg.eigvalsh(s_probe[np.ix_(keep, keep)])[0] > 0.0)
-    except ArithmeticError:
-        ms_stable = False
+    keep = loop.networked_index
+    ms_stable = _certified_stable(solver, keep)
+    if not ms_stable:  # no proof from the rough solve: the probe solved to its tolerance decides
+        try:
+            # only the sign of its smallest eigenvalue matters: a looser tolerance
+            s_probe = solver.solve(probe, tol=max(tol, 1e-6)).sum(axis=0)
+            ms_stable = bool(np.linalg.eigvalsh(s_probe[np.ix_(keep, keep)])[0] > 0.0)
+        except ArithmeticError:
+            ms_stable = False
     if not ms_stable:  # no stationary moments to solve for
         zero = np.zeros((n, n))
         return Moments(
@@ -240,6 +242,43 @@ def stationary_moments(
         np.zeros((loop.nu, loop.nu)),
     )
     return Moments(ss.sum(axis=0), np.sum(cs, axis=0), uu, solver.count, solver.residual, ms_stable)
+
+
+# The rough solve behind a stability certificate: relative residual of GMRES, and the margin
+# (relative to the largest entry of X) that the smallest eigenvalues must clear, far above
+# the rounding of one application of T.
+CERTIFICATE_TOL = 0.1
+CERTIFICATE_MARGIN = 1e-9
+
+
+def _certified_stable(solver: _Solver, keep: NDArray[np.intp]) -> bool:
+    """Whether a rough solve of the probe proves the networked loop mean-square stable.
+
+    For the positive operator ``T`` (on the networked states, which do not depend on the
+    error to the ideal), stacked matrices ``X_j > 0`` with ``X_j - T(X)_j > 0`` in every mode
+    prove its spectral radius below one (Lyapunov's theorem for Markov jump linear systems):
+    ``T(X) <= (1 - eps) X`` follows, and so ``T^k(Y) -> 0`` for every ``Y``. Any ``X`` will do,
+    so a few GMRES iterations suffice where the loop is comfortably stable, and the check is
+    one application of ``T``. False means no proof, not instability. The right-hand side is
+    the identity in every mode (not weighted by how often a mode occurs): a rare mode's part
+    of the residual then stays as small, relative to its own, as a frequent one's.
+    """
+    n, nm = solver.loop.n, solver.modes.n_modes
+    try:
+        x = solver.solve(np.tile(np.eye(n).ravel(), nm), tol=CERTIFICATE_TOL)
+    except ArithmeticError:
+        return False
+    r = solver._matvec(x.ravel()).reshape(x.shape)  # (I - T) X
+    ix = np.ix_(keep, keep)
+    for j in range(x.shape[0]):
+        y = x[j][ix]
+        d = r[j][ix]
+        margin = CERTIFICATE_MARGIN * float(np.abs(y).max())
+        if not np.linalg.eigvalsh(y)[0] > margin:
+            return False
+        if not np.linalg.eigvalsh(0.5 * (d + d.T))[0] > margin:
+            return False
+    return True
 
 
 class _Solver:
