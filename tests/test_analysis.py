@@ -264,6 +264,28 @@ def test_cli_grid_writes_table_and_maps(tmp_path, capsys: pytest.CaptureFixture[
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_grid_scans_each_controllers_boundary_once_and_jobs_agree(capsys: pytest.CaptureFixture[str]) -> None:
+    """A grid over the controller has a boundary per controller (scanned once for each, beside
+    the points, and filled into their rows: 145 ticks with the predictor, 47 without), and
+    two jobs give the rows one job gives."""
+    args = ["analyze", *(f"--set={s}" for s in [*EXACT, *constant_rtt(31)]), "--json"]
+    grid = ["--grid", "controller.use_predictor=true,false", "--grid", "loss=0,0.1"]
+    outs = []
+    for jobs in ("1", "2"):
+        assert main([*args, *grid, "--jobs", jobs]) == 0
+        outs.append(json.loads(capsys.readouterr().out))
+    found = {}
+    for r in outs[0]:
+        cfg = load_config(None, [*EXACT, f"controller.use_predictor={r['controller.use_predictor']}"])
+        found[r["controller.use_predictor"]] = r["boundary_rtt_ticks"]
+        assert r["boundary_rtt_ticks"] == boundary_rtt_ticks(_point(cfg).spec)
+    assert len(set(found.values())) == 2, found
+    slow = {"analysis_cpu_s"}
+    assert [{k: v for k, v in r.items() if k not in slow} for r in outs[0]] == [
+        {k: v for k, v in r.items() if k not in slow} for r in outs[1]
+    ]
+
+
 @pytest.mark.parametrize(
     "args,needs",
     [

@@ -166,7 +166,8 @@ def _point_job(item: tuple[dict[str, str], Any, bool, int]) -> dict[str, Any]:
     from .core import analyze, simulate_check
 
     values, cfg, check, seeds = item
-    row: dict[str, Any] = {**{k: _number(v) for k, v in values.items()}, **analyze(cfg)}
+    # the boundary is the controller's, not the point's: scanned once per controller (_grid)
+    row: dict[str, Any] = {**{k: _number(v) for k, v in values.items()}, **analyze(cfg, boundary=False)}
     if check:
         row.update(simulate_check(cfg, seeds, 1))
         row["ratio"] = _ratio(row["expected_rss"], row["simulated_rss_median"])
@@ -180,27 +181,52 @@ def _number(text: str) -> Any:
         return text
 
 
+def _boundary_job(spec: Any) -> int | None:
+    from .core import boundary_rtt_ticks
+
+    return boundary_rtt_ticks(spec)
+
+
 def _grid(points: list[tuple[dict[str, str], Any]], args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The points' rows, in the grid's order. The constant-RTT boundary depends on the plant
+    and the controller only: it is scanned once for each distinct one, as a job of its own
+    beside the points (each worker scanned it before), and filled into the rows."""
     from tqdm import tqdm
 
+    from .core import BOUNDARY_SCAN_TICKS, loop_spec
+
+    specs = [loop_spec(cfg) for _, cfg in points]
+    distinct = list(dict.fromkeys(specs))
     items = [(v, cfg, bool(args.check), args.seeds) for v, cfg in points]
     bar = tqdm(total=len(items), desc="npcs analyze", unit="point", disable=None, file=sys.stderr)
+    bounds: list[int | None] = []
     rows: list[dict[str, Any]] = []
+
+    def take(result: Any) -> None:
+        if len(bounds) < len(distinct):
+            bounds.append(result)
+        else:
+            rows.append(result)
+            bar.update(1)
+
     try:
         if args.jobs > 1 and len(items) > 1:
             from joblib import Parallel, delayed
 
-            for row in Parallel(n_jobs=args.jobs, return_as="generator")(
-                delayed(_point_job)(it) for it in items
-            ):
-                rows.append(row)
-                bar.update(1)
+            jobs = [delayed(_boundary_job)(s) for s in distinct] + [delayed(_point_job)(it) for it in items]
+            for result in Parallel(n_jobs=args.jobs, return_as="generator")(jobs):
+                take(result)
         else:
+            for s in distinct:
+                take(_boundary_job(s))
             for it in items:
-                rows.append(_point_job(it))
-                bar.update(1)
+                take(_point_job(it))
     finally:
         bar.close()
+    found = dict(zip(distinct, bounds, strict=True))
+    for row, spec in zip(rows, specs, strict=True):
+        row["boundary_rtt_ticks"] = found[spec]
+        row["boundary_scan_ticks"] = BOUNDARY_SCAN_TICKS
     return rows
 
 

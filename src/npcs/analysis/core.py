@@ -10,6 +10,7 @@ linear analysis); a run that hits it is outside what the numbers describe.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -222,9 +223,10 @@ def _stationary(p: FloatArray) -> FloatArray:
     return np.asarray(pi / pi.sum())
 
 
+@functools.lru_cache(maxsize=4096)
 def constant_rtt_radius(spec: LoopSpec, rtt: int) -> float:
     """Spectral radius of the lifted closed loop (the ideal left out) when every packet makes
-    the round trip in ``rtt`` ticks."""
+    the round trip in ``rtt`` ticks (cached: the boundary's scan computes the same ones)."""
     loop = LiftedLoop(spec, LiftedLoop.needed_length(spec, rtt, rtt))
     red = loop.networked_reduced(loop.constant_rtt_matrix(rtt)[:, : loop.n])
     return float(np.max(np.abs(np.linalg.eigvals(red))))
