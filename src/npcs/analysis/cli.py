@@ -13,10 +13,12 @@ set). Heavy modules load only when the command runs (``npcs --help`` stays light
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import math
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -133,8 +135,15 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from .core import check_supported
 
     check_supported(points[0][1])
+    # the table's and the maps' libraries load while the workers compute (1.3 s that would
+    # otherwise wait for the last point)
+    preload = threading.Thread(target=_preload, daemon=True) if args.out is not None else None
+    if preload is not None:
+        preload.start()
     rows = _grid(points, args)
     if args.out is not None:
+        if preload is not None:
+            preload.join()
         _write_grid(rows, [k for k, _ in grid], args.out)
     if args.json:
         print(json.dumps([_ready(r) for r in rows]))
@@ -283,6 +292,17 @@ def _print_table(rows: list[dict[str, Any]], keys: list[str]) -> None:
     print("  ".join(f"{c:>14}" for c in cols))
     for r in rows:
         print("  ".join(f"{_fmt(r.get(c)):>14}" for c in cols))
+
+
+def _preload() -> None:
+    """Import what :func:`_write_grid` needs (a failure here is left to it to report)."""
+    with contextlib.suppress(Exception):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot
+        import pandas  # noqa: F401
+        import pyarrow.parquet  # noqa: F401
 
 
 def _write_grid(rows: list[dict[str, Any]], keys: list[str], out: Path) -> None:
