@@ -362,3 +362,31 @@ def test_the_report_shows_the_analysis_of_the_paper_loop_made_exact(tmp_path) ->
     text = (tmp_path / "report.md").read_text()
     assert "47 ticks = 376 ms" in text and "145 ticks = 1160 ms" in text
     assert paper_analysis(load_config(None, ["controller.tracking=servo"]), [], full=False) is None
+
+
+def test_the_reports_analysis_in_a_process_of_its_own_is_the_same() -> None:
+    """The report runs its analysis beside the figures, in a process of its own: what comes
+    back (through JSON) is what the same function returns here. Bit for bit under the
+    command line, where both processes run BLAS on one thread; this test process may run it
+    on more (numpy was loaded before the command line's setting), whose sums round
+    differently: the verdicts equal, the numbers to the solver's accuracy on the error's
+    small block (GMRES holds the whole moment to 1e-10; the RSS is 1e-5 of it)."""
+    from npcs.config import Config
+    from npcs.report.analysis import paper_analysis
+    from npcs.report.draw import analysis_aside
+
+    delay = {"experiment": "delay", "value": 0.05, "label": "50 ms", "error": None, "rss": 2.4e-7}
+    rows = [{**delay, "mean_rtt_s": np.float64(0.104), "seed": s} for s in range(2)]
+    rows.append({"experiment": "loss", "value": 0.1, "label": "10 %", "error": None, "mean_rtt_s": 0.25})
+    here = paper_analysis(Config(), rows, full=False)
+    there = analysis_aside(Config(), rows, full=False).result()
+    assert here is not None and there is not None
+    assert (there.dt, there.margin_s, there.boundary) == (here.dt, here.margin_s, here.boundary)
+    assert len(here.sweep) == 1 and here.sweep[0][2] is not None
+    assert np.allclose(
+        np.array(there.sweep, dtype=float), np.array(here.sweep, dtype=float), rtol=1e-9, atol=0
+    )
+    assert there.stability.keys() == here.stability.keys()
+    for mode, pts in here.stability.items():
+        assert [p[:3] for p in there.stability[mode]] == [p[:3] for p in pts]
+        assert np.allclose([p[3] for p in there.stability[mode]], [p[3] for p in pts], rtol=1e-6, atol=0)

@@ -25,7 +25,17 @@ import numpy as np
 from ..config import Config, apply_overrides, build_config, config_to_dict
 from ..experiments.stats import column, group, summarise
 
-__all__ = ["CAPTION", "FIGURE", "PaperAnalysis", "analysis_section", "draw", "paper_analysis"]
+__all__ = [
+    "CAPTION",
+    "FIGURE",
+    "ROW_KEYS",
+    "PaperAnalysis",
+    "analysis_section",
+    "draw",
+    "from_json",
+    "paper_analysis",
+    "to_json",
+]
 
 EXACT = ("plant.variation=none", "controller.use_estimator=false")
 MODES: dict[str, tuple[str, ...]] = {
@@ -58,6 +68,33 @@ class PaperAnalysis:
     stability: dict[str, list[tuple[float, float, bool, float]]] = field(default_factory=dict)
     """mode -> (mean RTT [s], loss rate, mean-square stable, expected RSS or inf)."""
     cpu_s: float = 0.0
+
+
+ROW_KEYS = ("experiment", "value", "label", "error", "mean_rtt_s", "rss")
+"""What :func:`paper_analysis` reads of the result rows (a process of its own gets only these)."""
+
+
+def to_json(res: PaperAnalysis) -> dict[str, Any]:
+    return {
+        "dt": res.dt,
+        "margin_s": res.margin_s,
+        "boundary": res.boundary,
+        "sweep": [list(t) for t in res.sweep],
+        "stability": {k: [list(t) for t in v] for k, v in res.stability.items()},
+        "cpu_s": res.cpu_s,
+    }
+
+
+def from_json(d: dict[str, Any]) -> PaperAnalysis:
+    """:func:`to_json`'s inverse (JSON keeps every float exactly, infinities included)."""
+    return PaperAnalysis(
+        d["dt"],
+        d["margin_s"],
+        dict(d["boundary"]),
+        [(a, b, c) for a, b, c in d["sweep"]],
+        {k: [(a, b, bool(c), e) for a, b, c, e in v] for k, v in d["stability"].items()},
+        d["cpu_s"],
+    )
 
 
 def _with(cfg: Config, overrides: Sequence[str]) -> Config:

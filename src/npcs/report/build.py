@@ -20,7 +20,7 @@ from .analysis import CAPTION as ANALYSIS_CAPTION
 from .analysis import FIGURE as ANALYSIS_FIGURE
 from .analysis import analysis_section, paper_analysis
 from .analysis import draw as draw_analysis
-from .draw import draw_figures
+from .draw import analysis_aside, draw_figures
 from .figures import FIGURES, _plt, draw_all
 from .page import Page
 
@@ -198,6 +198,9 @@ def build_report(
     def load(rid: str) -> dict[str, np.ndarray]:
         return read_trace(out / "traces" / f"{rid}.parquet")
 
+    full = (meta or {}).get("form") == "full"
+    # the analysis beside the figures, in a process of its own (on one job: after them, here)
+    aside = analysis_aside(base, rows, full=full) if isolate and jobs >= 2 else None
     if isolate:
         drawn = draw_figures(rows, out, load, base, jobs=jobs)
     else:
@@ -240,7 +243,7 @@ def build_report(
         page.table(["finding", "verdict", "this run"], [[c.paper, c.verdict, c.evidence] for c in beyond])
         page.bullets([f"{c.key}: {c.criterion}" for c in beyond])
     _controllers.section(page, rows)
-    analysed = paper_analysis(base, rows, full=(meta or {}).get("form") == "full")
+    analysed = aside.result() if aside is not None else paper_analysis(base, rows, full=full)
     if analysed is not None:
         analysis_section(page, analysed)
         drawn.append(draw_analysis(_plt(), analysed, out))

@@ -19,7 +19,7 @@ import subprocess
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -28,7 +28,7 @@ import numpy as np
 if TYPE_CHECKING:
     from ..config import Config
 
-__all__ = ["DrawError", "draw_figures", "main"]
+__all__ = ["DrawError", "analysis_aside", "draw_figures", "main"]
 
 _RENDER_ENV = {"LP_NUM_THREADS": "0"}
 """Mesa's software renderer (llvmpipe) draws in the calling thread: the same pixels, and a
@@ -57,6 +57,49 @@ def _child(args: list[str], env_defaults: dict[str, str] | None = None) -> Any:
         lines = proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"]
         raise DrawError(f"npcs report: drawing the {args[2]} failed: {lines[-1]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def analysis_aside(base: Config, rows: Sequence[dict[str, Any]], *, full: bool) -> Future[Any]:
+    """The report's analysis (:func:`npcs.report.analysis.paper_analysis`) in a process of its
+    own (``python -m npcs.report.draw part - analysis TMP``), started now and running beside
+    the figures: it needs no figure, and the figures leave a core idle while it would run
+    after them. The future's result is what ``paper_analysis`` returns, to the bit."""
+    from ..config import config_to_toml
+    from .analysis import ROW_KEYS, from_json
+
+    def clean(v: Any) -> Any:
+        return v.item() if hasattr(v, "item") else v
+
+    keep = [
+        {k: clean(r.get(k)) for k in ROW_KEYS} for r in rows if r["experiment"] in ("delay", "delay-long")
+    ]
+    tmp = Path(tempfile.mkdtemp(prefix="npcs-analysis-"))
+    (tmp / "base.toml").write_text(config_to_toml(base))
+    (tmp / "rows.json").write_text(json.dumps({"rows": keep, "full": full}))
+
+    def run() -> Any:
+        try:
+            answer = _child(["part", "-", "analysis", str(tmp)])
+        finally:
+            import shutil
+
+            shutil.rmtree(tmp, ignore_errors=True)
+        return None if answer is None else from_json(answer)
+
+    pool = ThreadPoolExecutor(max_workers=1)
+    try:
+        return pool.submit(run)
+    finally:
+        pool.shutdown(wait=False)  # the thread ends with its one task
+
+
+def _analysis(tmp: Path) -> dict[str, Any] | None:
+    from ..config import load_config
+    from .analysis import paper_analysis, to_json
+
+    data = json.loads((tmp / "rows.json").read_text())
+    res = paper_analysis(load_config(tmp / "base.toml"), data["rows"], full=bool(data["full"]))
+    return None if res is None else to_json(res)
 
 
 def draw_figures(
@@ -140,16 +183,20 @@ def _render(scene: Path, png: Path, width: int, height: int) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """``part OUT arm TMP``: draw the arm's paths, print what it drew and the scenes to render;
+    ``part - analysis TMP``: the report's analysis of the base config and rows left in TMP;
     ``render OUT WHAT SCENE PNG WIDTH HEIGHT``: render a solved scene, print the backend."""
     args = sys.argv[1:] if argv is None else argv
     answer: Any
     if args[:3] == ["part", args[1] if len(args) > 1 else "", "arm"] and len(args) == 4:
         answer = _draw_arm(Path(args[1]), Path(args[3]))
+    elif args[:1] == ["part"] and args[2:3] == ["analysis"] and len(args) == 4:
+        answer = _analysis(Path(args[3]))
     elif args[:1] == ["render"] and len(args) == 7:
         answer = _render(Path(args[3]), Path(args[4]), int(args[5]), int(args[6]))
     else:
         print(
-            "usage: python -m npcs.report.draw part OUT arm TMP | render OUT WHAT SCENE PNG W H",
+            "usage: python -m npcs.report.draw part OUT arm TMP | part - analysis TMP"
+            " | render OUT WHAT SCENE PNG W H",
             file=sys.stderr,
         )
         return 2
