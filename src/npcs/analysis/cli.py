@@ -138,9 +138,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     # the table's and the maps' libraries load while the workers compute (1.3 s that would
     # otherwise wait for the last point)
     preload = threading.Thread(target=_preload, daemon=True) if args.out is not None else None
-    if preload is not None:
-        preload.start()
-    rows = _grid(points, args)
+    rows = _grid(points, args, started=None if preload is None else preload.start)
     if args.out is not None:
         if preload is not None:
             preload.join()
@@ -196,10 +194,17 @@ def _boundary_job(spec: Any) -> int | None:
     return boundary_rtt_ticks(spec)
 
 
-def _grid(points: list[tuple[dict[str, str], Any]], args: argparse.Namespace) -> list[dict[str, Any]]:
+def _grid(
+    points: list[tuple[dict[str, str], Any]], args: argparse.Namespace, started: Any = None
+) -> list[dict[str, Any]]:
     """The points' rows, in the grid's order. The constant-RTT boundary depends on the plant
     and the controller only: it is scanned once for each distinct one, as a job of its own
-    beside the points (each worker scanned it before), and filled into the rows."""
+    beside the points (each worker scanned it before), and filled into the rows.
+
+    With more than one job the workers are forked from this process where the platform
+    forks (Linux): they start with the analysis already imported, where a fresh interpreter
+    spends a second on it. ``started`` is called once they run: threads are started only
+    then, so that none is forked."""
     from tqdm import tqdm
 
     from .core import BOUNDARY_SCAN_TICKS, loop_spec
@@ -207,31 +212,29 @@ def _grid(points: list[tuple[dict[str, str], Any]], args: argparse.Namespace) ->
     specs = [loop_spec(cfg) for _, cfg in points]
     distinct = list(dict.fromkeys(specs))
     items = [(v, cfg, bool(args.check), args.seeds) for v, cfg in points]
-    bar = tqdm(total=len(items), desc="npcs analyze", unit="point", disable=None, file=sys.stderr)
-    bounds: list[int | None] = []
-    rows: list[dict[str, Any]] = []
-
-    def take(result: Any) -> None:
-        if len(bounds) < len(distinct):
-            bounds.append(result)
-        else:
-            rows.append(result)
-            bar.update(1)
-
-    try:
+    with contextlib.ExitStack() as stack:
+        bounds_at: list[Any] = []
+        results: Any
         if args.jobs > 1 and len(items) > 1:
-            from joblib import Parallel, delayed
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
 
-            jobs = [delayed(_boundary_job)(s) for s in distinct] + [delayed(_point_job)(it) for it in items]
-            for result in Parallel(n_jobs=args.jobs, return_as="generator")(jobs):
-                take(result)
+            ctx = multiprocessing.get_context("fork" if sys.platform == "linux" else "spawn")
+            pool = stack.enter_context(ProcessPoolExecutor(args.jobs, mp_context=ctx))
+            bounds_at = [pool.submit(_boundary_job, s) for s in distinct]  # the workers start here
+            results = pool.map(_point_job, items)
         else:
-            for s in distinct:
-                take(_boundary_job(s))
-            for it in items:
-                take(_point_job(it))
-    finally:
-        bar.close()
+            results = map(_point_job, items)
+        if started is not None:
+            started()
+        bar = stack.enter_context(
+            tqdm(total=len(items), desc="npcs analyze", unit="point", disable=None, file=sys.stderr)
+        )
+        bounds = [f.result() for f in bounds_at] if bounds_at else [_boundary_job(s) for s in distinct]
+        rows: list[dict[str, Any]] = []
+        for row in results:
+            rows.append(row)
+            bar.update(1)
     found = dict(zip(distinct, bounds, strict=True))
     for row, spec in zip(rows, specs, strict=True):
         row["boundary_rtt_ticks"] = found[spec]
