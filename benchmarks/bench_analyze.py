@@ -1,6 +1,6 @@
 """Benchmark: the cost of ``npcs analyze``, as CPU time, and its agreement with simulation.
 
-    python benchmarks/bench_analyze.py [--repeat N] [--jobs J] [--size S] [--no-check]
+    python benchmarks/bench_analyze.py [--repeat N] [--jobs J] [--size S] [--no-check] [--rev REV]
 
 1. One point: the paper's loop with the predictor and the exact model, a constant 248 ms RTT
    (31 ticks), Bernoulli loss of 25 % each way (``analyze`` without the boundary scan, which
@@ -8,7 +8,9 @@
    Target: <= 50 ms. The same for Gilbert-Elliott loss and for netem's uniform jitter.
 2. A map of ``--size`` x ``--size`` points (default 20 x 20: mean RTT 50-400 ms x loss 0-30 %)
    through ``npcs analyze --grid ... --jobs J`` as a whole process: its wall time and the CPU
-   of the process tree. Target: <= 10 s with 2 jobs on 2 cores.
+   of the process tree. Target: <= 10 s with 2 jobs on 2 cores. With ``--rev REV`` the map
+   of git revision ``REV``'s sources too (extracted as ``benchmarks/bench_ur.py --rev``
+   does), alternating with this tree's run by run, and the ratio of each pair's wall time.
 3. Unless ``--no-check``: predicted RSS against the median of 20 simulated 60 s runs at the
    targets' points (constant RTT with Bernoulli loss, with Gilbert-Elliott loss, i.i.d.
    delays), with the ratio (target: within 10 %), for the paper's axis and for the DC motor
@@ -85,7 +87,9 @@ def bench_point(sets: list[str], repeat: int) -> list[float]:
     return out
 
 
-def bench_map(size: int, jobs: int, repeat: int) -> tuple[list[float], list[float]]:
+def bench_map(size: int, jobs: int, repeat: int, src: Path | None = None) -> tuple[list[float], list[float]]:
+    """Wall and tree CPU of the map, ``repeat`` times (``src``: another revision's sources)."""
+    env = None if src is None else {**os.environ, "PYTHONPATH": str(src)}
     walls, cpus = [], []
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as tmp:
@@ -97,7 +101,7 @@ def bench_map(size: int, jobs: int, repeat: int) -> tuple[list[float], list[floa
             ]  # fmt: skip
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
-            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env)
             walls.append(time.perf_counter() - t0)
             after = resource.getrusage(resource.RUSAGE_CHILDREN)
             cpus.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
@@ -132,6 +136,7 @@ def main() -> None:
     ap.add_argument("--no-check", action="store_true")
     ap.add_argument("--check-only", action="store_true", help="only part 3")
     ap.add_argument("--motor-only", action="store_true", help="part 3 for the DC motor only")
+    ap.add_argument("--rev", help="also time the map of this git revision, alternating run by run")
     args = ap.parse_args()
     if args.check_only or args.motor_only:
         check(20, args.jobs, args.motor_only)
@@ -141,12 +146,34 @@ def main() -> None:
         cpu = bench_point(sets, args.repeat)
         target = "  target <= 50 ms: " + ("met" if statistics.median(cpu) <= 0.05 else "MISSED")
         print(f"  {name:55s} {spread(cpu)}" + (target if name.startswith("constant 31 ticks, B") else ""))
-    walls, cpus = bench_map(args.size, args.jobs, max(1, args.repeat // 3))
+    rounds = max(1, args.repeat // 3)
+    with tempfile.TemporaryDirectory() as tmp:
+        old_src = None
+        if args.rev:
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            from bench_ur import extract_revision
+
+            old_src = extract_revision(args.rev, Path(tmp))
+        walls, cpus, old_walls, old_cpus = [], [], [], []
+        for _ in range(rounds):  # interleaved: the pairs share the machine's load
+            w, c = bench_map(args.size, args.jobs, 1)
+            walls += w
+            cpus += c
+            if old_src is not None:
+                w, c = bench_map(args.size, args.jobs, 1, old_src)
+                old_walls += w
+                old_cpus += c
     verdict = "met" if statistics.median(walls) <= 10.0 else "MISSED"
     print(
         f"\n{args.size} x {args.size} map, --jobs {args.jobs}: wall {spread(walls, 's', 1.0)}, "
         f"CPU (tree) {spread(cpus, 's', 1.0)}  target <= 10 s: {verdict}"
     )
+    if old_walls:
+        ratio = [a / b for a, b in zip(walls, old_walls, strict=True)]
+        print(
+            f"  revision {args.rev}: wall {spread(old_walls, 's', 1.0)}, CPU (tree) {spread(old_cpus, 's', 1.0)}; "
+            f"wall ratio this tree / {args.rev}: median {statistics.median(ratio):.3f} ({min(ratio):.3f} - {max(ratio):.3f})"
+        )
     if not args.no_check:
         check(20, args.jobs)
 
