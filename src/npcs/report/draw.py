@@ -8,7 +8,8 @@ draws the arm's 3-D paths and solves the scene of its rendering, and once that o
 another (``... render``) renders it; both exit when done. The two lanes cost about the same,
 so on two cores the figures take about half their time in one process. With one job the arm
 comes after the others. The figures are those the same functions draw in one process (byte
-for byte), listed in the same order; the command's process never imports MuJoCo.
+for byte), listed in the same order; the command's process never imports MuJoCo. The
+report's analysis (:func:`analysis_aside`) runs in a third lane, started before the figures.
 """
 
 from __future__ import annotations
