@@ -188,12 +188,6 @@ def _number(text: str) -> Any:
         return text
 
 
-def _boundary_job(spec: Any) -> int | None:
-    from .core import boundary_rtt_ticks
-
-    return boundary_rtt_ticks(spec)
-
-
 def _grid(
     points: list[tuple[dict[str, str], Any]], args: argparse.Namespace, started: Any = None
 ) -> list[dict[str, Any]]:
@@ -207,7 +201,7 @@ def _grid(
     then, so that none is forked."""
     from tqdm import tqdm
 
-    from .core import BOUNDARY_SCAN_TICKS, loop_spec
+    from .core import BOUNDARY_SCAN_TICKS, boundary_rtt_ticks, loop_spec
 
     specs = [loop_spec(cfg) for _, cfg in points]
     distinct = list(dict.fromkeys(specs))
@@ -221,7 +215,7 @@ def _grid(
 
             ctx = multiprocessing.get_context("fork" if sys.platform == "linux" else "spawn")
             pool = stack.enter_context(ProcessPoolExecutor(args.jobs, mp_context=ctx))
-            bounds_at = [pool.submit(_boundary_job, s) for s in distinct]  # the workers start here
+            bounds_at = [pool.submit(boundary_rtt_ticks, s) for s in distinct]  # the workers start here
             results = pool.map(_point_job, items)
         else:
             results = map(_point_job, items)
@@ -230,7 +224,7 @@ def _grid(
         bar = stack.enter_context(
             tqdm(total=len(items), desc="npcs analyze", unit="point", disable=None, file=sys.stderr)
         )
-        bounds = [f.result() for f in bounds_at] if bounds_at else [_boundary_job(s) for s in distinct]
+        bounds = [f.result() for f in bounds_at] if bounds_at else [boundary_rtt_ticks(s) for s in distinct]
         rows: list[dict[str, Any]] = []
         for row in results:
             rows.append(row)

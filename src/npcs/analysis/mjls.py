@@ -218,10 +218,10 @@ def stationary_moments(
         return np.concatenate([_mix(p, parts, j).ravel() for j in range(nm)])
 
     solver = _Solver(loop, groups, modes, tol, maxiter)
-    probe = np.concatenate([pi[j] * np.eye(n).ravel() for j in range(nm)])
     keep = loop.networked_index
     ms_stable = _certified_stable(solver, keep)
     if not ms_stable:  # no proof from the rough solve: the probe solved to its tolerance decides
+        probe = np.concatenate([pi[j] * np.eye(n).ravel() for j in range(nm)])
         try:
             # only the sign of its smallest eigenvalue matters: a looser tolerance
             s_probe = solver.solve(probe, tol=max(tol, 1e-6)).sum(axis=0)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,7 @@ from ..experiments.stats import column, group, summarise
 __all__ = [
     "CAPTION",
     "FIGURE",
-    "ROW_KEYS",
+    "analysis_rows",
     "PaperAnalysis",
     "analysis_section",
     "draw",
@@ -70,19 +70,23 @@ class PaperAnalysis:
     cpu_s: float = 0.0
 
 
+SWEEPS = ("delay", "delay-long")
+"""The experiments whose rows :func:`paper_analysis` reads: the delay sweeps."""
 ROW_KEYS = ("experiment", "value", "label", "error", "mean_rtt_s", "rss")
-"""What :func:`paper_analysis` reads of the result rows (a process of its own gets only these)."""
+"""What it reads of each of those rows."""
+
+
+def analysis_rows(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """What :func:`paper_analysis` reads of ``rows``, JSON-ready (for a process of its own)."""
+
+    def plain(v: Any) -> Any:
+        return v.item() if hasattr(v, "item") else v
+
+    return [{k: plain(r.get(k)) for k in ROW_KEYS} for r in rows if r["experiment"] in SWEEPS]
 
 
 def to_json(res: PaperAnalysis) -> dict[str, Any]:
-    return {
-        "dt": res.dt,
-        "margin_s": res.margin_s,
-        "boundary": res.boundary,
-        "sweep": [list(t) for t in res.sweep],
-        "stability": {k: [list(t) for t in v] for k, v in res.stability.items()},
-        "cpu_s": res.cpu_s,
-    }
+    return asdict(res)
 
 
 def from_json(d: dict[str, Any]) -> PaperAnalysis:
@@ -141,7 +145,7 @@ def paper_analysis(base: Config, rows: Sequence[dict[str, Any]], *, full: bool) 
     dt = base.sim.time_step_s
     boundary = {mode: boundary_rtt_ticks(loop_spec(_with(exact, o))) for mode, o in MODES.items()}
     out = PaperAnalysis(dt, first["delay_margin_s"], boundary)
-    sweep = {**group(rows, "delay"), **group(rows, "delay-long")}
+    sweep = {k: v for name in SWEEPS for k, v in group(rows, name).items()}
     for _value, runs in sorted(sweep.items()):
         rtts_seen = column(runs, "mean_rtt_s")
         rss = column(runs, "rss")

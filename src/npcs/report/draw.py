@@ -64,16 +64,12 @@ def analysis_aside(base: Config, rows: Sequence[dict[str, Any]], *, full: bool) 
     """The report's analysis (:func:`npcs.report.analysis.paper_analysis`) in a process of its
     own (``python -m npcs.report.draw part - analysis TMP``), started now and running beside
     the figures: it needs no figure, and the figures leave a core idle while it would run
-    after them. The future's result is what ``paper_analysis`` returns, to the bit."""
+    after them. The future's result is what ``paper_analysis`` returns (to the bit when both
+    processes run BLAS on one thread, as the command line sets)."""
     from ..config import config_to_toml
-    from .analysis import ROW_KEYS, from_json
+    from .analysis import analysis_rows, from_json
 
-    def clean(v: Any) -> Any:
-        return v.item() if hasattr(v, "item") else v
-
-    keep = [
-        {k: clean(r.get(k)) for k in ROW_KEYS} for r in rows if r["experiment"] in ("delay", "delay-long")
-    ]
+    keep = analysis_rows(rows)
     tmp = Path(tempfile.mkdtemp(prefix="npcs-analysis-"))
     (tmp / "base.toml").write_text(config_to_toml(base))
     (tmp / "rows.json").write_text(json.dumps({"rows": keep, "full": full}))
