@@ -11,10 +11,11 @@ import pytest
 
 from npcs import load_config
 from npcs.analysis import analyze, boundary_rtt_ticks, constant_rtt_radius, mjls, simulate_check
-from npcs.analysis.core import _point, network_modes
+from npcs.analysis.core import _Point, _point, network_modes
 from npcs.analysis.lifted import Branch, LiftedLoop, LoopSpec
-from npcs.analysis.mjls import ms_spectral_radius, stationary_moments
+from npcs.analysis.mjls import NetworkModes, ms_spectral_radius, stationary_moments
 from npcs.cli import main
+from npcs.config import Config
 from npcs.control.lqr import axis_delay_margin, axis_lqr_gain
 from oracles import delayed_loop_radius
 
@@ -28,6 +29,14 @@ def constant_rtt(d: int) -> list[str]:
     return [
         f"network.{c}.delay.{k}" for c in ("forward", "feedback") for k in ("kind=constant", f"base_s={half}")
     ]
+
+
+def _lifted(cfg: Config) -> tuple[_Point, LiftedLoop, NetworkModes]:
+    """The point, its lifted loop (long enough for every RTT and estimate) and network modes."""
+    pt = _point(cfg)
+    est_max = max(e for e, _ in pt.rtt.estimates(8))
+    loop = LiftedLoop(pt.spec, LiftedLoop.needed_length(pt.spec, pt.rtt.max_rtt, est_max))
+    return pt, loop, network_modes(loop, pt.rtt, pt.feedback, pt.forward)
 
 
 def loss(kind: str, rate: float, *extra: str) -> list[str]:
@@ -151,11 +160,7 @@ def test_moments_match_a_monte_carlo_run_of_the_jump_system(network: list[str]) 
         *([] if "network.forward.delay.kind=uniform" in network else ["network.forward.delay.kind=constant"]),
         *network,
     ]
-    cfg = load_config(None, sets)
-    pt = _point(cfg)
-    est_max = max(e for e, _ in pt.rtt.estimates(8))
-    loop = LiftedLoop(pt.spec, LiftedLoop.needed_length(pt.spec, pt.rtt.max_rtt, est_max))
-    modes = network_modes(loop, pt.rtt, pt.feedback, pt.forward)
+    pt, loop, modes = _lifted(load_config(None, sets))
     predicted = stationary_moments(loop, modes).s[2, 2]
     simulated = _monte_carlo(loop, modes, pt.rtt.rtt_pmf, chains=400, steps=1500, seed=3)
     assert simulated == pytest.approx(predicted, rel=0.06)
@@ -184,11 +189,9 @@ def test_the_stability_certificate_never_claims_an_unstable_loop(
     moments is the spectral radius's either way."""
     proved = {}
     for d in ticks:
-        cfg = load_config(None, [*EXACT, "controller.use_predictor=false", *constant_rtt(d), *network])
-        pt = _point(cfg)
-        est_max = max(e for e, _ in pt.rtt.estimates(8))
-        loop = LiftedLoop(pt.spec, LiftedLoop.needed_length(pt.spec, pt.rtt.max_rtt, est_max))
-        modes = network_modes(loop, pt.rtt, pt.feedback, pt.forward)
+        _, loop, modes = _lifted(
+            load_config(None, [*EXACT, "controller.use_predictor=false", *constant_rtt(d), *network])
+        )
         radius = ms_spectral_radius(loop, modes)
         solver = mjls._Solver(loop, [mjls._Groups(loop, b) for b in modes.branches], modes, 1e-9, 10)
         proved[d] = mjls._certified_stable(solver, loop.networked_index)
