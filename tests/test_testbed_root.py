@@ -160,9 +160,10 @@ def _paired_probe(tb: Testbed, seconds: float, key: str, *overrides: str) -> tup
     first is this run's baseline of what the host's own path adds (veth, TUN, wake-ups), so
     what the emulator adds is held against it, not against a figure of some other machine.
     A slow spell of the shared VM's host that slows its path (one CI run had every packet
-    about 2.5 ms late for half a minute, the retake too) moves both; a fault of the emulator (a wrong delay, a
-    late or early release, a queueing error) moves only the second. Taken again once when a
-    direction is off by more than its bound: a spell that starts between the two passes."""
+    about 2.5 ms late for half a minute, the retake too) moves both; a fault of the emulator (a
+    wrong delay, a late or early release, a queueing error) moves only the second, in every
+    take. Taken again, up to ``TAKES`` times in all, while a direction is off by more than its
+    bound: a spell that starts or ends between the two passes moves one of them only."""
 
     def once() -> tuple[dict, dict]:
         _configure(
@@ -176,17 +177,30 @@ def _paired_probe(tb: Testbed, seconds: float, key: str, *overrides: str) -> tup
         return base, _probe(tb, seconds)
 
     base, s = once()
-    if _off(base, s, key):
+    for _ in range(TAKES - 1):
+        if not _off(base, s, key):
+            break
         base, s = once()
     return base, s
 
 
+# A pair of probes is taken at most this many times (see _paired_probe).
+TAKES = 3
+
+
 def _off(base: dict, s: dict, key: str) -> list[str]:
-    """The directions whose ``key`` delay, against the baseline's, is off by more than a bound."""
+    """The directions whose ``key`` delay, against the baseline's, is off by more than a bound:
+    its median shifted by ``MEAN_TARGET`` or more, or its p99 by ``P99_TARGET``.
+
+    The median, not the mean, holds where the delay lies: a window of a few seconds on this
+    shared VM can hold a few packets tens of milliseconds late (the host, not the emulator),
+    which move a mean by a millisecond (a CI run: median shift 0.48 ms, mean shift 1.14 ms)
+    and a median not at all; the tail has its own bound, the p99's. A wrong delay or a release
+    late or early by a constant moves the median; late releases now and then move the p99."""
     return [
         d
         for d in ("feedback", "forward")
-        if abs(s[d][key]["mean"] - base[d][key]["mean"]) >= MEAN_TARGET
+        if abs(s[d][key]["p50"] - base[d][key]["p50"]) >= MEAN_TARGET
         or s[d][key]["p99"] - base[d][key]["p99"] >= P99_TARGET
     ]
 
@@ -202,13 +216,17 @@ def test_added_delay_without_cross_traffic(testbed: Testbed) -> None:
         d, b = s[name], base[name]
         assert d["lost"] == 0 and b["lost"] == 0
         assert b["added_s"]["mean"] < HOST_PATH_LIMIT, b
+        emu = s["emulator"]["directions"][name]
+        # the configured delay is the one applied, to every probe, with no queueing
+        rows = np.asarray(emu["probe_records"]["rows"], dtype=float)
+        cols = emu["probe_records"]["columns"]
+        assert np.all(rows[:, cols.index("delay_s")] == 0.125) and np.all(rows[:, cols.index("wait_s")] == 0)
         # what the emulator adds is the configured 125 ms, to within the bound of the baseline
-        assert d["one_way_s"]["mean"] - b["one_way_s"]["mean"] == pytest.approx(0.125, abs=MEAN_TARGET), (
-            d,
-            b,
-        )
+        assert d["one_way_s"]["p50"] - b["one_way_s"]["p50"] == pytest.approx(0.125, abs=MEAN_TARGET), (d, b)
         assert d["added_s"]["p99"] - b["added_s"]["p99"] < P99_TARGET, (d, b)
         assert d["added_s"]["p50"] > 0  # the kernel's hops take time; nothing arrives early
+        # its own releases are on time: lateness (release minus due, on its clock) within the bounds
+        assert emu["lateness_s"]["p50"] < MEAN_TARGET and emu["lateness_s"]["p99"] < P99_TARGET, emu
 
 
 @needs_cross
@@ -230,7 +248,7 @@ def test_added_delay_with_cross_traffic(testbed: Testbed, tmp_path: Path) -> Non
         d, b = s[name], base[name]
         emu, emu_b = s["emulator"]["directions"][name], base["emulator"]["directions"][name]
         assert b["unmodelled_s"]["mean"] < HOST_PATH_LIMIT, b
-        assert abs(d["unmodelled_s"]["mean"] - b["unmodelled_s"]["mean"]) < MEAN_TARGET, (d, b)
+        assert abs(d["unmodelled_s"]["p50"] - b["unmodelled_s"]["p50"]) < MEAN_TARGET, (d, b)
         assert d["unmodelled_s"]["p99"] - b["unmodelled_s"]["p99"] < P99_TARGET, (d, b)
         # the queueing the emulated link imposes is real, and small at this load
         assert d["added_s"]["mean"] - b["unmodelled_s"]["mean"] < 3 * MEAN_TARGET, (d, b)
