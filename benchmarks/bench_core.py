@@ -37,6 +37,17 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 
 
+def positive_hours(text: str) -> float:
+    """``--long-hours``: a number of hours above zero (a run needs a duration)."""
+    try:
+        h = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of hours: {text!r}") from None
+    if not 0 < h < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be above 0 and finite, got {text}")
+    return h
+
+
 def cpu_self() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -150,7 +161,7 @@ def fmt(values: list[float], scale: float = 1e3, unit: str = "ms") -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--repeat", type=int, default=7)
-    ap.add_argument("--long-hours", type=float, default=10.0, help="hours of the long run's memory check")
+    ap.add_argument("--long-hours", type=positive_hours, default=10.0, help="hours of the long run's memory check")
     args = ap.parse_args()
     from npcs import load_config, simulate
 

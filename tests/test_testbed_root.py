@@ -217,10 +217,12 @@ def test_added_delay_without_cross_traffic(testbed: Testbed) -> None:
         assert d["lost"] == 0 and b["lost"] == 0
         assert b["added_s"]["mean"] < HOST_PATH_LIMIT, b
         emu = s["emulator"]["directions"][name]
-        # the configured delay is the one applied, to every probe, with no queueing
+        # the configured delay is the one applied, to every probe; at this load nothing queues
+        # beyond a packet's serialisation (a probe read just behind another waits for it)
         rows = np.asarray(emu["probe_records"]["rows"], dtype=float)
         cols = emu["probe_records"]["columns"]
-        assert np.all(rows[:, cols.index("delay_s")] == 0.125) and np.all(rows[:, cols.index("wait_s")] == 0)
+        assert np.all(rows[:, cols.index("delay_s")] == 0.125)
+        assert rows[:, cols.index("wait_s")].max() < MEAN_TARGET
         # what the emulator adds is the configured 125 ms, to within the bound of the baseline
         assert d["one_way_s"]["p50"] - b["one_way_s"]["p50"] == pytest.approx(0.125, abs=MEAN_TARGET), (d, b)
         assert d["added_s"]["p99"] - b["added_s"]["p99"] < P99_TARGET, (d, b)
@@ -234,16 +236,26 @@ def test_added_delay_with_cross_traffic(testbed: Testbed, tmp_path: Path) -> Non
     """With 40 % cross load both ways the emulator still keeps its time: what the delay
     function and the queue do not explain stays within the targets of the same path just
     before, without the cross traffic (the baseline; changing the delay under a running TCP
-    flow would upset the flow, so the baseline is taken before it starts)."""
+    flow would upset the flow, so the baseline is taken before it starts). Taken again, the
+    baseline and the cross traffic with it, up to ``TAKES`` times while a direction is off
+    (as :func:`_paired_probe`, against a spell of the host between the two probes)."""
     cfg = load_config(None, ["testbed.cross.load=0.4"])
-    _configure(testbed, "testbed.cross.load=0.4")
-    base = _probe(testbed, 4.0)
-    with CrossTraffic(testbed, cfg.testbed, duration_s=13.0, log_dir=tmp_path) as ct:  # room for a retake
-        time.sleep(2.5)
-        s = _probe(testbed, 4.0)
-        if _off(base, s, "unmodelled_s"):
+
+    def once(k: int) -> tuple[dict, dict, CrossTraffic]:
+        _configure(testbed, "testbed.cross.load=0.4")
+        base = _probe(testbed, 4.0)
+        with CrossTraffic(testbed, cfg.testbed, duration_s=8.0, log_dir=tmp_path / str(k)) as ct:
+            time.sleep(2.5)
             s = _probe(testbed, 4.0)
-        assert ct.procs
+            assert ct.procs
+        assert _leftovers_of(ct) == []
+        return base, s, ct
+
+    base, s, ct = once(0)
+    for k in range(1, TAKES):
+        if not _off(base, s, "unmodelled_s"):
+            break
+        base, s, _ = once(k)
     for name in ("feedback", "forward"):
         d, b = s[name], base[name]
         emu, emu_b = s["emulator"]["directions"][name], base["emulator"]["directions"][name]
@@ -257,7 +269,6 @@ def test_added_delay_with_cross_traffic(testbed: Testbed, tmp_path: Path) -> Non
         assert emu["cross_tcp"]["throughput_bps"] > 0.7 * 5e6
         # the emulator's own release lateness is one part of the unmodelled delay: same bound
         assert emu["lateness_s"]["p99"] - emu_b["lateness_s"]["p99"] < P99_TARGET, (emu["lateness_s"], emu_b)
-    assert _leftovers_of(ct) == []
 
 
 def _leftovers_of(ct: CrossTraffic) -> list[int]:

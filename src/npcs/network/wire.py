@@ -289,9 +289,11 @@ def scan(datagram: bytes | bytearray | memoryview, tag: int) -> Header | str:
 
 def _floats(data: bytes, offset: int) -> FloatArray:
     v = np.frombuffer(data, dtype=">f8", offset=offset).astype(np.float64)
-    if not np.isfinite(v).all():
-        raise WireError("nonfinite")
-    if v.size and np.abs(v).max() > MAX_VALUE:
+    # one reduction on the way every valid packet takes: NaN and inf fail ``<=`` too, and only
+    # then is it worked out which of the two errors it is
+    if v.size and not np.abs(v).max() <= MAX_VALUE:
+        if not np.isfinite(v).all():
+            raise WireError("nonfinite")
         raise WireError("range", f"a value beyond {MAX_VALUE:g}")
     return v
 
