@@ -161,7 +161,9 @@ def fmt(values: list[float], scale: float = 1e3, unit: str = "ms") -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--repeat", type=int, default=7)
-    ap.add_argument("--long-hours", type=positive_hours, default=10.0, help="hours of the long run's memory check")
+    ap.add_argument(
+        "--long-hours", type=positive_hours, default=10.0, help="hours of the long run's memory check"
+    )
     args = ap.parse_args()
     from npcs import load_config, simulate
 

@@ -241,7 +241,7 @@ def test_added_delay_with_cross_traffic(testbed: Testbed, tmp_path: Path) -> Non
     (as :func:`_paired_probe`, against a spell of the host between the two probes)."""
     cfg = load_config(None, ["testbed.cross.load=0.4"])
 
-    def once(k: int) -> tuple[dict, dict, CrossTraffic]:
+    def once(k: int) -> tuple[dict, dict]:
         _configure(testbed, "testbed.cross.load=0.4")
         base = _probe(testbed, 4.0)
         with CrossTraffic(testbed, cfg.testbed, duration_s=8.0, log_dir=tmp_path / str(k)) as ct:
@@ -249,13 +249,13 @@ def test_added_delay_with_cross_traffic(testbed: Testbed, tmp_path: Path) -> Non
             s = _probe(testbed, 4.0)
             assert ct.procs
         assert _leftovers_of(ct) == []
-        return base, s, ct
+        return base, s
 
-    base, s, ct = once(0)
+    base, s = once(0)
     for k in range(1, TAKES):
         if not _off(base, s, "unmodelled_s"):
             break
-        base, s, _ = once(k)
+        base, s = once(k)
     for name in ("feedback", "forward"):
         d, b = s[name], base[name]
         emu, emu_b = s["emulator"]["directions"][name], base["emulator"]["directions"][name]
