@@ -23,6 +23,7 @@ from npcs.experiments.stats import FULL_SEEDS, INCONCLUSIVE, NOT, REPRODUCED, VE
 from npcs.experiments.store import ResultStore, RunSpec
 
 SHORT = ["sim.duration_s=6", "sim.eval_start_s=2"]
+MOTOR = Path(__file__).resolve().parent.parent / "examples" / "dc_motor.toml"
 
 
 def _specs(n_seeds: int = 3, margins: tuple[int, ...] = (4, 8)) -> list[RunSpec]:
@@ -114,7 +115,8 @@ def test_killed_process_resumes(tmp_path: Path) -> None:
 
 def test_failing_run_is_recorded_and_the_sweep_goes_on(tmp_path: Path) -> None:
     good = _specs(n_seeds=1, margins=(4,))
-    bad = RunSpec("x", "p", 0, 0, load_config(None, [*SHORT, "sim.engine=compiled", "plant.kind=ur5"]))
+    # the compiled engine does not cover the lti plant: this run fails
+    bad = RunSpec("x", "p", 0, 0, load_config(MOTOR, [*SHORT, "sim.engine=compiled"]))
     s = execute([*good, bad], ResultStore(tmp_path), progress=False)
     assert (s.ran, s.failed) == (2, 1)
     rows = {r["experiment"]: r for r in ResultStore(tmp_path).table([*good, bad])}

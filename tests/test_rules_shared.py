@@ -5,7 +5,8 @@ each mutation is a line switched on at run time by a number. Importing the copy 
 that the built module is older than its sources and rebuild it. Then, for each mutation, both
 offline engines (and, for the channel's rules, the testbed's link emulator) must change, and
 the two engines must still agree bit for bit: had a rule two copies, mutating one would change
-one engine only.
+one engine only. The runs are of the axis plant and, where MuJoCo is installed, of the arm (the
+compiled loop of either plant calls the same rules).
 """
 
 from __future__ import annotations
@@ -71,6 +72,12 @@ DRIVER = textwrap.dedent(
             "network.forward.loss.rate=0.2", "network.feedback.rate_bps=12000", "network.feedback.queue_bytes=300"]
     SERVO = ["sim.duration_s=4", "sim.eval_start_s=1", "network.forward.loss.kind=bernoulli",
              "network.forward.loss.rate=0.2", "controller.tracking=servo", "controller.state_filter=kalman"]
+    # the arm (its compiled loop drives the same rules), where MuJoCo is installed
+    try:
+        import mujoco  # noqa: F401
+        RUNS = (SETS, SERVO, ["plant.kind=ur5", *SETS[2:], "sim.duration_s=2", "sim.eval_start_s=1"])
+    except ImportError:
+        RUNS = (SETS, SERVO)
 
     def digest(result, metrics_too):
         h = hashlib.sha256()
@@ -92,7 +99,7 @@ DRIVER = textwrap.dedent(
         _rules._set_mutant(k)
         res = {}
         for engine in ("compiled", "objects"):
-            runs = [simulate(load_config(None, [*sets, f"sim.engine={engine}"])) for sets in (SETS, SERVO)]
+            runs = [simulate(load_config(None, [*sets, f"sim.engine={engine}"])) for sets in RUNS]
             res[engine] = {"trace": "".join(digest(r, False) for r in runs),
                            "all": "".join(digest(r, True) for r in runs)}
         res["link"] = hashlib.sha256(json.dumps(link()).encode()).hexdigest()

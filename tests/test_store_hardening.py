@@ -16,6 +16,7 @@ from npcs.config import load_config
 from npcs.experiments.store import PlanConflict, ResultStore, RunSpec, validate_record
 from test_realtime_process import _group
 
+MOTOR = Path(__file__).resolve().parent.parent / "examples" / "dc_motor.toml"
 SHORT = ["--set", "sim.duration_s=2", "--set", "sim.eval_start_s=1", "--no-progress", "--jobs", "1"]
 
 
@@ -92,9 +93,8 @@ def test_failed_runs_are_retried_and_the_exit_status_says_they_remain(tmp_path):
     """Before: a resumed sweep skipped its failed run and exited 0 with it in the table."""
     out = tmp_path / "s"
     args = (
-        "sweep", *SHORT, "--set", "plant.kind=ur5", "--grid", "sim.engine=compiled", "--seeds", "1",
-        "--out", str(out),
-    )  # fmt: skip  # the compiled engine refuses the arm: the run fails
+        "sweep", str(MOTOR), *SHORT, "--grid", "sim.engine=compiled", "--seeds", "1", "--out", str(out),
+    )  # fmt: skip  # the compiled engine does not cover the lti plant: the run fails
     assert _cli(*args).returncode == 1
     p = _cli(*args, "--no-retry")
     assert p.returncode == 1 and "0 ran" in p.stderr and "1 failed in all" in p.stderr

@@ -300,3 +300,46 @@ def test_cli_simulate_arm(capsys: pytest.CaptureFixture[str]) -> None:
     assert m["n_axes"] == 3 and len(m["rss_axes"]) == 3 and m["rss"] > 0
     assert main(["simulate", "--set", "plant.kind=ur5", "--set", "reference.centre_m=[0,0,0]"]) == 2
     assert "reference.centre_m" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- the two engines
+
+ENGINE_CASES = {
+    "paper": ("sim.duration_s=8",),
+    "loss and reordering": (
+        "sim.duration_s=20",
+        "network.forward.delay.variation_s=0.3",  # falls faster than 1 s/s at times: packets overtake
+        "network.forward.delay.base_s=0.3",
+        "network.forward.loss.kind=bernoulli",
+        "network.forward.loss.rate=0.2",
+        "network.feedback.loss.kind=gilbert",
+        "network.feedback.loss.rate=0.1",
+        "network.feedback.rate_bps=20000",
+        "network.feedback.queue_bytes=400",
+    ),
+    "refusals and brakes": ("sim.duration_s=8", "plant.ur.tcp_speed_mps=0.09"),
+    "servo and Kalman": ("sim.duration_s=6", "controller.tracking=servo", "controller.state_filter=kalman"),
+}
+
+
+@pytest.mark.parametrize("case", list(ENGINE_CASES))
+def test_compiled_loop_of_the_arm_equals_the_object_engine(case: str) -> None:
+    """The compiled loop (npcs.rules.ArmEngine) runs the object engine's tick: the same trace,
+    bit for bit, and the same metrics and arm counters (all but wall-clock timings)."""
+    from npcs.metrics import TIMING_KEYS
+
+    sets = (*ENGINE_CASES[case], "sim.eval_start_s=2")
+    a = simulate(arm_cfg(*sets, "sim.engine=objects"))
+    b = simulate(arm_cfg(*sets, "sim.engine=compiled"))
+    assert a.trace.keys() == b.trace.keys()
+    for name in a.trace:
+        np.testing.assert_array_equal(a.trace[name], b.trace[name], err_msg=name)
+    ma, mb = (
+        {k: v for k, v in r.metrics.items() if k not in TIMING_KEYS and k != "wall_time_s"} for r in (a, b)
+    )
+    assert json.dumps(ma, sort_keys=True, default=str) == json.dumps(mb, sort_keys=True, default=str)
+    m = a.metrics
+    if case == "refusals and brakes":  # the case exercises what it is named for
+        assert m["refused_speed"] > 0 and m["plant_brake_trips"] > 0, m
+    if case == "loss and reordering":
+        assert m["stale_packets"] > 0 and m["control_packets_delivered"] < m["control_packets_sent"], m

@@ -112,8 +112,9 @@ class SimConfig(_Model):
     divergence_m: PositiveFloat = 1.0
     """The run counts as diverged, and stops, once |x1 - x1_ideal| exceeds this."""
     engine: Literal["auto", "compiled", "objects"] = "auto"
-    """Offline engine: 'compiled' (the axis plant, fast), 'objects' (every plant; the
-    reference the compiled one is tested against), 'auto' picks compiled where it applies."""
+    """Offline engine: 'compiled' (the axis plant and the simulated arm, fast), 'objects'
+    (every plant; the reference the compiled one is tested against), 'auto' picks compiled
+    where it applies."""
 
     @model_validator(mode="after")
     def _ticks_bounded(self) -> SimConfig:

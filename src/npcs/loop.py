@@ -9,8 +9,9 @@ real-time plant node differ only in their clock and transport.
    the same noise under the same controller without the network (:class:`npcs.rules.IdealLaw`),
    and remember what both applied.
 
-The compiled offline loop (:class:`npcs.rules.AxisEngine`) runs the same rules in the same
-order for the axis plant; the tests hold the engines to the same trace.
+The compiled offline loop (:class:`npcs.rules.AxisEngine`, :class:`npcs.rules.ArmEngine`)
+runs the same rules in the same order for the axis plant and the simulated arm; the tests hold
+the engines to the same trace.
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ from typing import Any, cast
 
 import numpy as np
 from llvmlite import ir
-from numba import njit, types
+from numba import carray, cfunc, njit, types
 from numba.extending import intrinsic
 from numpy.typing import NDArray
 
@@ -125,7 +125,7 @@ N_COUNTS = BRAKING + 1
 # the arm's state array: Jacobian (6 x 6), TCP position and velocity (3 x 2), v_cmd, applied
 ST_JAC, ST_X, ST_VCMD, ST_APPLIED, ST_SIZE = 0, 36, 42, 45, 48
 # the integer table: MuJoCo's functions (see MJ_FUNCTIONS), model, data, substeps, site, body
-IP_MODEL, IP_DATA, IP_SUBSTEPS, IP_SITE, IP_BODY = 5, 6, 7, 8, 9
+IP_MODEL, IP_DATA, IP_SUBSTEPS, IP_SITE, IP_BODY, IP_SIZE = 5, 6, 7, 8, 9, 10
 # the parameter array: servo gains and step, windup, singularity, limits, held rotation
 P_KV, P_KP, P_KD, P_H, P_WINDUP, P_EPS, P_DAMPING = range(7)
 P_REACH, P_VMAX, P_DECEL, P_DT = range(7, 11)
@@ -536,3 +536,28 @@ def servo_qdd(
             for j in range(6):
                 mat[i, j] = jac[i, j]
     solve_linear(mat, rhs, out)
+
+
+# --------------------------------------------------------------------------- the C entry point
+
+_F64, _I64 = types.CPointer(types.float64), types.CPointer(types.int64)
+ARM_STEP_SIGNATURE = types.void(_I64, _F64, _F64, _F64, _F64, _F64, _F64, _F64, _F64, _F64, _F64, _I64, _F64)
+"""``arm_step``'s arguments as C pointers, in its order (the compiled offline loop calls it)."""
+
+
+def _arm_step_c(
+    ip, par, u, th, qpos, qvel, bias, ctrl, xpos, xmat, st, counts, torque_limit
+):  # pragma: no cover - compiled
+    arm_step(
+        carray(ip, IP_SIZE), carray(par, P_SIZE), carray(u, 3), carray(th, 3), carray(qpos, 6),
+        carray(qvel, 6), carray(bias, 6), carray(ctrl, 6), carray(xpos, 3), carray(xmat, 9),
+        carray(st, ST_SIZE), carray(counts, N_COUNTS), carray(torque_limit, 6),
+    )  # fmt: skip
+
+
+@cache
+def arm_step_entry() -> Any:
+    """:func:`arm_step` as a C function (numba ``cfunc``, cached like the rest), for the
+    compiled offline loop (:class:`npcs.rules.ArmEngine`): its ``.address`` is what the loop
+    calls, with the arrays the arm holds. Compiled on first use, not at import."""
+    return cfunc(ARM_STEP_SIGNATURE, cache=True)(_arm_step_c)

@@ -25,6 +25,7 @@ that schedule as the arm's equivalent one-axis parameters.
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -60,6 +61,9 @@ from .kernels import (
     arm_step,
     mj_functions,
 )
+
+if TYPE_CHECKING:
+    from ..rules import ArmArrays
 from .ur5_model import (
     TOOL_DOWN,
     VELOCITY_WINDUP_MPS,
@@ -236,6 +240,16 @@ class URArm(Plant):
         self.applied = self._applied.copy()
         self.braking = bool(self._counts[BRAKING])
         self._next_tick = k + 1
+
+    def compiled_arrays(self) -> ArmArrays:
+        """The arrays :meth:`step` runs the compiled tick on, for the compiled offline loop
+        (:class:`npcs.rules.ArmEngine`): the same memory, so :meth:`counters` and
+        :attr:`state` read what that loop did. :attr:`applied` and :attr:`braking` are
+        updated by :meth:`step` only."""
+        from ..rules import ArmArrays
+
+        qpos, qvel, bias, ctrl, xpos, xmat = self._views
+        return ArmArrays(self._ip, self._par, qpos, qvel, bias, ctrl, xpos, xmat, self._st, self._counts)
 
     def counters(self) -> dict[str, int]:
         """Plant-side event counts of the run so far."""

@@ -15,6 +15,8 @@ from pathlib import Path
 from . import build as _build
 
 __all__ = [
+    "ArmArrays",
+    "ArmEngine",
     "AxisEngine",
     "AxisState",
     "ChannelCore",
@@ -75,6 +77,8 @@ _ensure_built()
 
 from ._rules import (  # noqa: E402
     SOURCE_HASH,
+    ArmArrays,
+    ArmEngine,
     AxisEngine,
     AxisState,
     ChannelCore,

@@ -28,13 +28,14 @@ cdef class AxisEngine:
     cdef public i64 ticks_run, state_delivered, control_delivered, control_bytes, ring_overwritten
     cdef public bint diverged
     cdef public double fwd_in_use
-    # state packets in flight, by tick: a ring of samples and what they report
+    cdef public int n_axes
+    # state packets in flight, by tick: a ring of samples (n_axes, 4) and what they report
     cdef i64 ring_mask
     cdef i64[::1] ring_tick, ring_ans, ring_arr
-    cdef double[:, ::1] ring_samples
-    # control packets in flight: a pool of slots with a free list
+    cdef double[:, :, ::1] ring_samples
+    # control packets in flight: a pool of slots (n_axes, width) with a free list
     cdef i64[::1] pool_answer, pool_start, pool_free
-    cdef double[:, ::1] pool_values
+    cdef double[:, :, ::1] pool_values
     cdef Py_ssize_t n_free
     # this tick's arrivals at the plant
     cdef i64[::1] inbox_idx
@@ -58,6 +59,7 @@ cdef class AxisEngine:
         int control_size,
         initial_state=(0.0, 0.0),
         i64 ring_ticks=65536,
+        int n_axes=1,
     ):
         self.ctrl = ctrl
         self.comp = comp
@@ -65,7 +67,7 @@ cdef class AxisEngine:
         self.feedback = feedback
         self.metrics = metrics
         self.ref = ref
-        self.side = PlantSide(1)
+        self.side = PlantSide(n_axes)
         self.heap = EventHeap(1024)
         self.dt = time_step
         self.limit = accel_limit
@@ -82,6 +84,7 @@ cdef class AxisEngine:
         self.ring_overwritten = 0
         self.diverged = False
         self.fwd_in_use = NAN
+        self.n_axes = n_axes
         n = 1
         while n < ring_ticks:
             n *= 2
@@ -89,10 +92,10 @@ cdef class AxisEngine:
         self.ring_tick = np.full(n, -1, dtype=np.int64)
         self.ring_ans = np.zeros(n, dtype=np.int64)
         self.ring_arr = np.zeros(n, dtype=np.int64)
-        self.ring_samples = np.zeros((n, 4))
+        self.ring_samples = np.zeros((n, n_axes, 4))
         self.pool_answer = np.zeros(64, dtype=np.int64)
         self.pool_start = np.zeros(64, dtype=np.int64)
-        self.pool_values = np.zeros((64, ctrl.width))
+        self.pool_values = np.zeros((64, n_axes, ctrl.width))
         self.pool_free = np.arange(63, -1, -1, dtype=np.int64)
         self.n_free = 64
         self.inbox_idx = np.zeros(64, dtype=np.int64)
@@ -125,7 +128,7 @@ cdef Py_ssize_t pool_take(AxisEngine e) except -1:
         n = e.pool_answer.shape[0]
         pa = np.zeros(2 * n, dtype=np.int64)
         ps = np.zeros(2 * n, dtype=np.int64)
-        pv = np.zeros((2 * n, e.ctrl.width))
+        pv = np.zeros((2 * n, e.n_axes, e.ctrl.width))
         pa[:n] = e.pool_answer
         ps[:n] = e.pool_start
         pv[:n] = e.pool_values
@@ -168,20 +171,21 @@ cdef int deliver_state(AxisEngine e, i64 m, double t_ev) except -1:
     """A state packet reaches the controller: answer it, and send the control packet on."""
     cdef i64 slot = m & e.ring_mask
     cdef Py_ssize_t p
-    cdef int j
+    cdef int j, ax
     cdef double arr
     e.state_delivered += 1
     if e.ring_tick[slot] != m:
         e.ring_overwritten += 1  # in flight longer than the ring holds: lost
         return 0
-    if not ctrl_on_state(e.ctrl, m, e.ring_samples[slot : slot + 1, :], e.ring_ans[slot], e.ring_arr[slot], e.ref):
+    if not ctrl_on_state(e.ctrl, m, e.ring_samples[slot], e.ring_ans[slot], e.ring_arr[slot], e.ref):
         return 0
     e.control_bytes += <i64>e.control_size
     p = pool_take(e)
     e.pool_answer[p] = m
     e.pool_start[p] = e.ctrl.s
-    for j in range(e.ctrl.width):
-        e.pool_values[p, j] = e.ctrl.ov[0, j]
+    for ax in range(e.n_axes):
+        for j in range(e.ctrl.width):
+            e.pool_values[p, ax, j] = e.ctrl.ov[ax, j]
     arr = channel_transmit(e.forward, t_ev, e.control_size, True)
     if arr >= 0.0:
         heap_push(e.heap, arr, 1, EV_CONTROL, p, t_ev)
@@ -190,27 +194,28 @@ cdef int deliver_state(AxisEngine e, i64 m, double t_ev) except -1:
     return 0
 
 
-cdef int axis_tick(AxisEngine e, i64 k, double* noise, double* coef, double* theta, double* row) except -1:
-    cdef double t = k * e.dt
-    cdef double y[2]
-    cdef double yi[2]
-    cdef double arrival, fb_delay, u, ui, r1, t_ev, t_sent
-    cdef i64 slot, kind, idx
-    cdef Py_ssize_t i, p
-    # 1. sample and send the state
-    y[0] = e.x1 + noise[0]
-    y[1] = e.x2 + noise[1]
-    slot = k & e.ring_mask
+cdef double send_state(AxisEngine e, i64 k, double t, double* y) except? -2.0:
+    """Step 1 of tick ``k``: the measured state ``y`` (n_axes, 2) into the feedback channel;
+    the packet's delay, NaN when it is lost."""
+    cdef i64 slot = k & e.ring_mask
+    cdef double arrival
     e.ring_tick[slot] = k  # a packet in flight for longer than the ring loses its slot
-    plant_samples(e.side, y, 2, &e.ring_samples[slot, 0])
+    plant_samples(e.side, y, 2, &e.ring_samples[slot, 0, 0])
     e.ring_ans[slot] = e.comp.c_answer if e.comp.has_newest else -1
     e.ring_arr[slot] = e.comp.c_arrival if e.comp.has_newest else -1
     arrival = channel_transmit(e.feedback, t, e.state_size, True)
-    fb_delay = NAN
-    if arrival >= 0.0:
-        fb_delay = arrival - t
-        heap_push(e.heap, arrival, 1, EV_STATE, k, t)
-    # 2. everything that arrives by now
+    if arrival < 0.0:
+        return NAN
+    heap_push(e.heap, arrival, 1, EV_STATE, k, t)
+    return arrival - t
+
+
+cdef int deliver_due(AxisEngine e, i64 k, double t) except -1:
+    """Steps 2 and 3 up to the input: every arrival due by ``t`` (state packets answered,
+    control packets into the inbox), then the inbox offered to the compensator."""
+    cdef double t_ev, t_sent
+    cdef i64 kind, idx
+    cdef Py_ssize_t i, p
     while e.heap.size > 0 and e.heap.t[0] <= t:
         heap_pop(e.heap)
         i = e.heap.size
@@ -223,13 +228,35 @@ cdef int axis_tick(AxisEngine e, i64 k, double* noise, double* coef, double* the
         else:
             e.control_delivered += 1
             inbox_add(e, idx, t_sent, t_ev)
-    # 3. apply
     for i in range(e.n_inbox):
         p = e.inbox_idx[i]
-        if comp_receive(e.comp, e.pool_answer[p], e.pool_start[p], e.pool_values[p : p + 1, :], k):
+        if comp_receive(e.comp, e.pool_answer[p], e.pool_start[p], e.pool_values[p], k):
             e.fwd_in_use = e.inbox_arr[i] - e.inbox_sent[i]
         pool_give(e, p)
     e.n_inbox = 0
+    return 0
+
+
+cdef void tail_columns(AxisEngine e, double fb_delay, double* row) noexcept:
+    """The trace row's last four columns: RTT estimate, forward delay of the packet in use,
+    this tick's feedback delay, the answer tick in use."""
+    row[0] = e.ctrl.rtt_ticks * e.dt
+    row[1] = e.fwd_in_use
+    row[2] = fb_delay
+    row[3] = e.comp.c_answer if e.comp.has_newest else -1
+
+
+cdef int axis_tick(AxisEngine e, i64 k, double* noise, double* coef, double* theta, double* row) except -1:
+    cdef double t = k * e.dt
+    cdef double y[2]
+    cdef double yi[2]
+    cdef double fb_delay, u, ui, r1
+    # 1. sample and send the state
+    y[0] = e.x1 + noise[0]
+    y[1] = e.x2 + noise[1]
+    fb_delay = send_state(e, k, t, y)
+    # 2. everything that arrives by now, 3. apply
+    deliver_due(e, k, t)
     comp_input(e.comp, k, &y[1])
     u = e.comp.uv[0]
     # the ideal twin, on the same noise
@@ -255,10 +282,7 @@ cdef int axis_tick(AxisEngine e, i64 k, double* noise, double* coef, double* the
     row[13] = e.ctrl.th[0, 0]
     row[14] = e.ctrl.th[0, 1]
     row[15] = e.ctrl.th[0, 2]
-    row[16] = e.ctrl.rtt_ticks * e.dt
-    row[17] = e.fwd_in_use
-    row[18] = fb_delay
-    row[19] = e.comp.c_answer if e.comp.has_newest else -1
+    tail_columns(e, fb_delay, &row[16])
     metrics_add(e.metrics, row)
     # step both plants
     axis_step(&e.x1, &e.x2, coef[0], coef[1], coef[2], coef[3], coef[4], coef[5], u)

@@ -1,7 +1,10 @@
-"""The compiled engine: the offline run of the axis plant in the compiled loop, chunk by chunk.
+"""The compiled engine: the offline run of the axis plant, or of the simulated arm, in the
+compiled loop, chunk by chunk.
 
 It drives the same rules as the object engine (:mod:`npcs.sim.objects`), in the same order,
-inside :class:`npcs.rules.AxisEngine`; the tests hold the two to the same trace, bit for bit.
+inside :class:`npcs.rules.AxisEngine` (the axis) or :class:`npcs.rules.ArmEngine` (the arm and
+its ideal twin in MuJoCo, each tick the arm's compiled step of :mod:`npcs.plants.kernels`); the
+tests hold the two engines to the same trace, bit for bit.
 Chunks of :data:`~npcs.sim.parts.CHUNK_TICKS` ticks bound the memory a run needs: parameters,
 noise and trace rows exist only for the chunk being run (the trace is kept, streamed to a file
 or dropped, as asked).
@@ -21,15 +24,20 @@ from ..network.wire import control_packet_size, state_packet_size
 from ..plants.axis import AxisTables
 from ..reference import make_reference
 from ..result import RunResult
-from ..rules import AxisEngine
-from .parts import CHUNK_TICKS, TraceRequest, build_parts, finish_metrics
+from ..rules import ArmEngine, AxisEngine
+from .parts import CHUNK_TICKS, TraceRequest, build_parts, finish_metrics, twin_counters
 
 __all__ = ["simulate_compiled", "compiled_supported"]
 
 
+ARM_KINDS = ("ur5",)
+"""The simulated arm's plant kinds: the compiled loop runs them with :class:`npcs.rules.ArmEngine`."""
+
+
 def compiled_supported(cfg: Config) -> bool:
-    """The compiled engine covers the axis plant; other plants use the object engine."""
-    return cfg.plant.kind == "axis"
+    """The compiled engine covers the axis plant and the simulated arm; other plants (lti)
+    use the object engine."""
+    return cfg.plant.kind == "axis" or cfg.plant.kind in ARM_KINDS
 
 
 def _ring_ticks(cfg: Config) -> int:
@@ -50,6 +58,8 @@ def simulate_compiled(
     """Run ``cfg`` (the axis plant) on the compiled engine."""
     if not compiled_supported(cfg):
         raise ValueError(f"the compiled engine does not cover plant.kind = {cfg.plant.kind!r}")
+    if cfg.plant.kind in ARM_KINDS:
+        return _simulate_arm(cfg, trace or TraceRequest(), progress)
     wall0 = time.perf_counter()
     n = cfg.n_ticks
     parts = build_parts(cfg, make_reference(cfg), 1, trace or TraceRequest())
@@ -89,5 +99,63 @@ def simulate_compiled(
         control_delivered=engine.control_delivered,
         control_bytes=engine.control_bytes,
         wall_time_s=time.perf_counter() - wall0,
+    )
+    return RunResult(cfg, metrics, parts.sink.trace())
+
+
+def _simulate_arm(cfg: Config, trace: TraceRequest, progress: Callable[[int, int], None] | None) -> RunResult:
+    """The simulated arm and its ideal twin (MuJoCo) in the compiled loop."""
+    from ..plants import make_plants
+    from ..plants.kernels import BRAKING, ST_APPLIED, ST_X, arm_step_entry
+    from ..plants.ur import URArm
+
+    wall0 = time.perf_counter()
+    n = cfg.n_ticks
+    plant, ideal, reference = make_plants(cfg, n)
+    assert isinstance(plant, URArm) and isinstance(ideal, URArm)
+    parts = build_parts(cfg, reference, 3, trace)
+    shared = plant.shared
+    engine = ArmEngine(
+        parts.unit,
+        parts.comp,
+        parts.forward,
+        parts.feedback,
+        parts.metrics,
+        parts.reference,
+        time_step=cfg.sim.time_step_s,
+        accel_limit=cfg.plant.accel_limit_mps2,
+        divergence=cfg.sim.divergence_m,
+        ideal=ideal_law(cfg, parts.reference, 3),
+        state_size=state_packet_size(3),
+        control_size=control_packet_size(3, cfg.controller.delay_margin),
+        ring_ticks=_ring_ticks(cfg),
+        arm=plant.compiled_arrays(),
+        twin=ideal.compiled_arrays(),
+        noise=shared.noise,
+        theta=shared.theta,
+        torque_limit=shared.torque_limit,
+        step_address=arm_step_entry().address,
+        st_x=ST_X,
+        st_applied=ST_APPLIED,
+        braking=BRAKING,
+    )
+    rows = np.empty((CHUNK_TICKS, parts.metrics.ncols))
+    for k0 in range(0, n, CHUNK_TICKS):
+        ran = engine.run_arm_chunk(k0, min(n, k0 + CHUNK_TICKS), rows)
+        parts.sink.add(rows[:ran])
+        if progress is not None:
+            progress(k0 + ran, n)
+        if engine.diverged:
+            break
+    parts.sink.close()
+    metrics = finish_metrics(
+        parts,
+        ticks_run=engine.ticks_run,
+        diverged=engine.diverged,
+        state_delivered=engine.state_delivered,
+        control_delivered=engine.control_delivered,
+        control_bytes=engine.control_bytes,
+        wall_time_s=time.perf_counter() - wall0,
+        plant_counters=twin_counters(plant, ideal),
     )
     return RunResult(cfg, metrics, parts.sink.trace())

@@ -31,7 +31,15 @@ from ..network.wire import TAG_SIZE, ControlPacket, StatePacket, decode, encode
 from ..plants import make_plants
 from ..result import RunResult
 from ..rules import EventHeap
-from .parts import CHUNK_TICKS, RunParts, TraceRequest, build_parts, finish_metrics, refuse_hardware
+from .parts import (
+    CHUNK_TICKS,
+    RunParts,
+    TraceRequest,
+    build_parts,
+    finish_metrics,
+    refuse_hardware,
+    twin_counters,
+)
 
 __all__ = ["simulate_objects"]
 
@@ -98,8 +106,6 @@ def simulate_objects(
     finally:
         plant.close()
         ideal.close()
-    counters = {key: int(v) for key, v in plant.counters().items()}
-    counters.update({"ideal_" + key: int(v) for key, v in ideal.counters().items()})
     metrics = finish_metrics(
         parts,
         ticks_run=ticks_run,
@@ -108,7 +114,7 @@ def simulate_objects(
         control_delivered=tally[1],
         control_bytes=tally[2],
         wall_time_s=time.perf_counter() - wall0,
-        plant_counters=counters,
+        plant_counters=twin_counters(plant, ideal),
     )
     return RunResult(cfg, metrics, parts.sink.trace())
 

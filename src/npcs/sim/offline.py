@@ -1,7 +1,8 @@
 """The offline runner: ``simulate(cfg)``, on the compiled engine where it applies.
 
-Two engines drive the same rules (:mod:`npcs.rules`): the compiled loop of the axis plant
-(:mod:`npcs.sim.compiled`) and the object engine of any plant (:mod:`npcs.sim.objects`); the
+Two engines drive the same rules (:mod:`npcs.rules`): the compiled loop of the axis plant and
+of the simulated arm (:mod:`npcs.sim.compiled`) and the object engine of any plant
+(:mod:`npcs.sim.objects`); the
 tests hold them to the same trace, bit for bit. ``sim.engine`` picks one ('auto': compiled
 where it applies). The offline runner is not paced: it refuses plants that drive hardware.
 """

@@ -21,7 +21,7 @@ from ..control.unit import ControlUnit
 from ..metrics import Metrics, build_metrics, trace_columns
 from ..model import NOMINAL_THETA
 from ..network.channel import Channel, make_channels
-from ..plants import HARDWARE_KINDS
+from ..plants import HARDWARE_KINDS, Plant
 from ..reference import Reference
 from ..result import TraceSink
 from ..rules import MetricsCore, ReferenceWindow
@@ -84,6 +84,13 @@ def build_parts(cfg: Config, reference: Reference, n_axes: int, trace: TraceRequ
     return RunParts(
         cfg, n_axes, window, unit, DelayCompensator.from_config(cfg, n_axes), forward, feedback, acc, sink
     )
+
+
+def twin_counters(plant: Plant, ideal: Plant) -> dict[str, int]:
+    """The plant's event counters and its ideal twin's (prefixed ``ideal_``), for the metrics."""
+    counters = {key: int(v) for key, v in plant.counters().items()}
+    counters.update({"ideal_" + key: int(v) for key, v in ideal.counters().items()})
+    return counters
 
 
 def finish_metrics(
