@@ -6,9 +6,9 @@ Times ``npcs simulate --set plant.kind=ur5`` (the default scenario: 250 ms mean 
 paper's parameter changes, noise, every feature on) in a child process after a warm-up run,
 and prints the process CPU time (``time.process_time``: what a shared machine's load does
 not inflate) and the wall time of each run, their medians with the spread (min - max), and
-the ratio of simulated to CPU time ("x faster than real time"); then how that CPU time
-splits between the two arms (``URArm.step``, ``measure``, ``state``) and the rest of the
-run (engine, network, controller), and the cost of one arm tick.
+the ratio of simulated to CPU time ("x faster than real time"); then the cost of one arm tick
+timed alone, and how much of a run the two arms' ticks take (twice the ticks times that cost)
+against the rest (engine, network, controller).
 
 ``--rev REV`` times the sources of git revision ``REV`` the same way, alternating with the
 working tree's run by run, for a before/after on the same load (the revision's ``src/`` is
@@ -35,7 +35,6 @@ import tempfile
 import time
 from io import BytesIO
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -62,41 +61,13 @@ def _arm_run(duration_s: float) -> tuple[float, float, dict]:
     return time.process_time() - c0, time.perf_counter() - w0, r.metrics.as_dict()
 
 
-def _plant_share(duration_s: float) -> tuple[float, float]:
-    """CPU time of one run, and of it the arms' own (step, measure, state, theta_at)."""
-    from npcs.plants import ur
-
-    spent = [0.0]
-    saved: dict[str, Any] = {name: vars(ur.URArm)[name] for name in ("step", "measure", "theta_at", "state")}
-
-    def timer(f: Any) -> Any:
-        def timed(self: Any, *args: Any) -> Any:
-            t = time.process_time()
-            try:
-                return f(self, *args)
-            finally:
-                spent[0] += time.process_time() - t
-
-        return timed
-
-    for name, f in saved.items():
-        setattr(ur.URArm, name, property(timer(f.fget)) if isinstance(f, property) else timer(f))
-    try:
-        cpu, _, _ = _arm_run(duration_s)
-    finally:
-        for name, f in saved.items():
-            setattr(ur.URArm, name, f)
-    return cpu, spent[0]
-
-
 def child(duration_s: float, repeat: int) -> None:
-    """Print, as JSON, the CPU and wall times of ``repeat`` runs and the arms' share of one."""
+    """Print, as JSON, the CPU and wall times of ``repeat`` runs and the cost of one arm tick."""
     import npcs
 
     _arm_run(6.0)  # warm-up: loads (or, on a first run, compiles) the kernels
     runs = [_arm_run(duration_s)[:2] for _ in range(repeat)]
-    cpu, plant = _plant_share(duration_s)
-    print(json.dumps({"src": str(Path(npcs.__file__).parent), "runs": runs, "split": [cpu, plant]}))
+    print(json.dumps({"src": str(Path(npcs.__file__).parent), "runs": runs, "tick_s": tick_cost()}))
 
 
 # --------------------------------------------------------------------------- the parent
@@ -145,7 +116,7 @@ def spread(xs: list[float]) -> str:
     return f"median {statistics.median(xs):6.3f} s  (min {min(xs):.3f}, max {max(xs):.3f}, {len(xs)} runs)"
 
 
-def report(label: str, runs: list[list[float]], split: list[float], d: float) -> float:
+def report(label: str, runs: list[list[float]], tick_s: float, d: float) -> float:
     cpu = [r[0] for r in runs]
     wall = [r[1] for r in runs]
     c = statistics.median(cpu)
@@ -156,26 +127,51 @@ def report(label: str, runs: list[list[float]], split: list[float], d: float) ->
         f"  x faster than real time     {d / c:6.1f} x on CPU time (runs from {d / max(cpu):.1f} to "
         f"{d / min(cpu):.1f}), {d / statistics.median(wall):.1f} x on wall time"
     )
-    total, plant = split
+    arms = 2 * round(d / 0.008) * tick_s
     print(
-        f"  of one run's CPU ({total:.3f} s)   arms {plant:.3f} s ({plant / total:.0%}), "
-        f"rest (engine, network, controller) {total - plant:.3f} s"
+        f"  one arm tick {tick_s * 1e6:.1f} us CPU (the check and the servo's MuJoCo steps, timed alone);"
+        f" the two arms' ticks {arms:.3f} s of the run's {c:.3f} s ({arms / c:.0%}), the rest"
+        f" (engine, network, controller) {c - arms:.3f} s"
     )
     return c
 
 
 def tick_cost(n: int = 2000) -> float:
-    """CPU time of one arm tick (the limit check and the servo over its MuJoCo steps) [s]."""
+    """CPU time of one arm tick (the limit check and the servo over its MuJoCo steps) [s]:
+    the compiled step called from a compiled loop, as the compiled engine calls it (no Python
+    in between), on smooth commands along the path."""
+    from numba import njit
+
     from npcs import load_config
+    from npcs.plants.kernels import arm_step
     from npcs.plants.ur import make_ur_plants
+
+    @njit(cache=False)
+    def loop(ip, par, cmds, th, qpos, qvel, bias, ctrl, xpos, xmat, st, counts, tl):  # type: ignore[no-untyped-def]
+        for k in range(cmds.shape[0]):
+            arm_step(ip, par, cmds[k], th[k], qpos, qvel, bias, ctrl, xpos, xmat, st, counts, tl)
 
     arm, _, _ = make_ur_plants(load_config(None, ["plant.kind=ur5"]), n + 1)
     u = np.array([0.05, -0.03, 0.04])
-    commands = [u * np.cos(0.01 * k) for k in range(n)]
-    arm.step(0, commands[0])
+    cmds = np.ascontiguousarray([u * np.cos(0.01 * k) for k in range(n)])
+    qpos, qvel, bias, ctrl, xpos, xmat = arm._views
+    args = (
+        arm._ip,
+        arm._par,
+        cmds,
+        arm.shared.theta,
+        qpos,
+        qvel,
+        bias,
+        ctrl,
+        xpos,
+        xmat,
+        arm._st,
+        arm._counts,
+    )
+    loop(*args[:2], cmds[:1], *args[3:], arm.shared.torque_limit)  # compiles the loop
     t0 = time.process_time()
-    for k in range(n):
-        arm.step(k, commands[k])
+    loop(*args, arm.shared.torque_limit)
     return (time.process_time() - t0) / n
 
 
@@ -260,19 +256,24 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-ur-") as tmp:
         old_src = extract_revision(args.rev, Path(tmp)) if args.rev else None
         # alternate the two trees run by run, so both see the same load
-        ours: dict = {"runs": [], "split": None}
-        theirs: dict = {"runs": [], "split": None}
+        ours: dict = {"runs": [], "tick_s": []}
+        theirs: dict = {"runs": [], "tick_s": []}
         for _ in range(args.repeat):
             for src, acc in ((None, ours), (old_src, theirs)) if old_src else ((None, ours),):
                 r = measure(src, d, 1)
                 acc["runs"] += r["runs"]
-                acc["split"] = acc["split"] or r["split"]
-    c_new = report("this tree", ours["runs"], ours["split"], d)
+                acc["tick_s"].append(r["tick_s"])
+    c_new = report("this tree", ours["runs"], statistics.median(ours["tick_s"]), d)
     if old_src is not None:
-        c_old = report(f"revision {args.rev}", theirs["runs"], theirs["split"], d)
-        print(f"  CPU time, this tree against {args.rev}: {c_new / c_old:.3f} ({c_old / c_new:.1f} x less)")
+        report(f"revision {args.rev}", theirs["runs"], statistics.median(theirs["tick_s"]), d)
+        pairs = [a[0] / b[0] for a, b in zip(ours["runs"], theirs["runs"], strict=True)]
+        r = statistics.median(pairs)
+        print(
+            f"  CPU time, this tree against {args.rev}, run by run: median {r:.3f} "
+            f"(range {min(pairs):.3f}-{max(pairs):.3f}; {1 / r:.1f} x less)"
+        )
     print(
-        f"  one arm tick (this tree)    {tick_cost() * 1e6:7.1f} us CPU   (the check and the servo's MuJoCo steps)"
+        f"  target: at least 100 x faster than real time on CPU time: {'met' if d / c_new >= 100 else 'missed'}"
     )
     if not args.speed_only:
         accuracy(d)
