@@ -25,7 +25,7 @@ from ..plants.axis import AxisTables
 from ..reference import make_reference
 from ..result import RunResult
 from ..rules import ArmEngine, AxisEngine
-from .parts import CHUNK_TICKS, TraceRequest, build_parts, finish_metrics, twin_counters
+from .parts import CHUNK_TICKS, RunParts, TraceRequest, build_parts, finish_metrics, twin_counters
 
 __all__ = ["simulate_compiled", "compiled_supported"]
 
@@ -55,36 +55,59 @@ def _ring_ticks(cfg: Config) -> int:
 def simulate_compiled(
     cfg: Config, *, trace: TraceRequest | None = None, progress: Callable[[int, int], None] | None = None
 ) -> RunResult:
-    """Run ``cfg`` (the axis plant) on the compiled engine."""
+    """Run ``cfg`` (the axis plant or the simulated arm) on the compiled engine."""
     if not compiled_supported(cfg):
         raise ValueError(f"the compiled engine does not cover plant.kind = {cfg.plant.kind!r}")
     if cfg.plant.kind in ARM_KINDS:
         return _simulate_arm(cfg, trace or TraceRequest(), progress)
     wall0 = time.perf_counter()
-    n = cfg.n_ticks
     parts = build_parts(cfg, make_reference(cfg), 1, trace or TraceRequest())
     tables = AxisTables(cfg, CHUNK_TICKS)
     engine = AxisEngine(
-        parts.unit,
-        parts.comp,
-        parts.forward,
-        parts.feedback,
-        parts.metrics,
-        parts.reference,
-        time_step=cfg.sim.time_step_s,
-        accel_limit=cfg.plant.accel_limit_mps2,
-        divergence=cfg.sim.divergence_m,
-        ideal=ideal_law(cfg, parts.reference, 1),
-        state_size=state_packet_size(1),
-        control_size=control_packet_size(1, cfg.controller.delay_margin),
-        initial_state=cfg.plant.initial_state,
-        ring_ticks=_ring_ticks(cfg),
+        *_loop_parts(parts), **_loop_settings(cfg, parts, 1), initial_state=cfg.plant.initial_state
     )
+
+    def chunk(k0: int, k1: int, rows: np.ndarray) -> int:
+        noise, theta, coef = tables.block(k0, k1)
+        return int(engine.run_chunk(k0, k1, noise, coef, theta, rows))
+
+    return _drive(cfg, parts, engine, chunk, progress, wall0)
+
+
+def _loop_parts(parts: RunParts) -> tuple[object, ...]:
+    """The rules' objects a compiled loop runs, in its constructor's order."""
+    return (parts.unit, parts.comp, parts.forward, parts.feedback, parts.metrics, parts.reference)
+
+
+def _loop_settings(cfg: Config, parts: RunParts, n_axes: int) -> dict[str, object]:
+    """The compiled loop's settings for ``n_axes`` axes (packet sizes, limits, the ideal law)."""
+    return {
+        "time_step": cfg.sim.time_step_s,
+        "accel_limit": cfg.plant.accel_limit_mps2,
+        "divergence": cfg.sim.divergence_m,
+        "ideal": ideal_law(cfg, parts.reference, n_axes),
+        "state_size": state_packet_size(n_axes),
+        "control_size": control_packet_size(n_axes, cfg.controller.delay_margin),
+        "ring_ticks": _ring_ticks(cfg),
+    }
+
+
+def _drive(
+    cfg: Config,
+    parts: RunParts,
+    engine: AxisEngine,
+    chunk: Callable[[int, int, np.ndarray], int],
+    progress: Callable[[int, int], None] | None,
+    wall0: float,
+    counters: Callable[[], dict[str, int]] | None = None,
+) -> RunResult:
+    """Run the ticks chunk by chunk (``chunk(k0, k1, rows)`` runs ticks k0 .. k1 - 1 into rows
+    and returns how many ran), streaming the trace; the run's result (with the plant's
+    ``counters()`` read after the run)."""
+    n = cfg.n_ticks
     rows = np.empty((CHUNK_TICKS, parts.metrics.ncols))
     for k0 in range(0, n, CHUNK_TICKS):
-        k1 = min(n, k0 + CHUNK_TICKS)
-        noise, theta, coef = tables.block(k0, k1)
-        ran = engine.run_chunk(k0, k1, noise, coef, theta, rows)
+        ran = chunk(k0, min(n, k0 + CHUNK_TICKS), rows)
         parts.sink.add(rows[:ran])
         if progress is not None:
             progress(k0 + ran, n)
@@ -99,6 +122,7 @@ def simulate_compiled(
         control_delivered=engine.control_delivered,
         control_bytes=engine.control_bytes,
         wall_time_s=time.perf_counter() - wall0,
+        plant_counters=None if counters is None else counters(),
     )
     return RunResult(cfg, metrics, parts.sink.trace())
 
@@ -110,25 +134,13 @@ def _simulate_arm(cfg: Config, trace: TraceRequest, progress: Callable[[int, int
     from ..plants.ur import URArm
 
     wall0 = time.perf_counter()
-    n = cfg.n_ticks
-    plant, ideal, reference = make_plants(cfg, n)
+    plant, ideal, reference = make_plants(cfg, cfg.n_ticks)
     assert isinstance(plant, URArm) and isinstance(ideal, URArm)
     parts = build_parts(cfg, reference, 3, trace)
     shared = plant.shared
     engine = ArmEngine(
-        parts.unit,
-        parts.comp,
-        parts.forward,
-        parts.feedback,
-        parts.metrics,
-        parts.reference,
-        time_step=cfg.sim.time_step_s,
-        accel_limit=cfg.plant.accel_limit_mps2,
-        divergence=cfg.sim.divergence_m,
-        ideal=ideal_law(cfg, parts.reference, 3),
-        state_size=state_packet_size(3),
-        control_size=control_packet_size(3, cfg.controller.delay_margin),
-        ring_ticks=_ring_ticks(cfg),
+        *_loop_parts(parts),
+        **_loop_settings(cfg, parts, 3),
         arm=plant.compiled_arrays(),
         twin=ideal.compiled_arrays(),
         noise=shared.noise,
@@ -139,23 +151,8 @@ def _simulate_arm(cfg: Config, trace: TraceRequest, progress: Callable[[int, int
         st_applied=ST_APPLIED,
         braking=BRAKING,
     )
-    rows = np.empty((CHUNK_TICKS, parts.metrics.ncols))
-    for k0 in range(0, n, CHUNK_TICKS):
-        ran = engine.run_arm_chunk(k0, min(n, k0 + CHUNK_TICKS), rows)
-        parts.sink.add(rows[:ran])
-        if progress is not None:
-            progress(k0 + ran, n)
-        if engine.diverged:
-            break
-    parts.sink.close()
-    metrics = finish_metrics(
-        parts,
-        ticks_run=engine.ticks_run,
-        diverged=engine.diverged,
-        state_delivered=engine.state_delivered,
-        control_delivered=engine.control_delivered,
-        control_bytes=engine.control_bytes,
-        wall_time_s=time.perf_counter() - wall0,
-        plant_counters=twin_counters(plant, ideal),
-    )
-    return RunResult(cfg, metrics, parts.sink.trace())
+    # the arms' counters, read after the run, are the arrays the loop stepped
+    return _drive(
+        cfg, parts, engine, lambda k0, k1, rows: int(engine.run_arm_chunk(k0, k1, rows)), progress, wall0,
+        lambda: twin_counters(plant, ideal),
+    )  # fmt: skip
