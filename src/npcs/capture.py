@@ -165,7 +165,10 @@ def network_layer(link: int, buf: bytes) -> Any:
 
 
 def keep_ports(src: Path, dst: Path, ports: Iterable[int]) -> int:
-    """Copy to ``dst`` the UDP datagrams of ``src`` from or to one of ``ports``; how many."""
+    """Copy to ``dst`` the UDP datagrams of ``src`` from one of ``ports`` to one of them; how
+    many. Both ends: a run's datagrams go between its own sockets, while a datagram of another
+    program that only shares one port number with the run (a socket of it that bound the same
+    ephemeral port before or after the run's, within the capture) is not the run's."""
     import dpkt
 
     wanted = set(ports)
@@ -182,7 +185,8 @@ def keep_ports(src: Path, dst: Path, ports: Iterable[int]) -> int:
             if (
                 ip is not None
                 and isinstance(ip.data, dpkt.udp.UDP)
-                and (ip.data.sport in wanted or ip.data.dport in wanted)
+                and ip.data.sport in wanted
+                and ip.data.dport in wanted
             ):
                 writer.writepkt(buf, ts=ts)
                 kept += 1
