@@ -61,10 +61,21 @@ cdef class ArmEngine(AxisEngine):
             raise ValueError("the arm's tables must be noise (n, 3, 2) and theta (n, 3)")
         if step_address == 0:
             raise ValueError("the arm's compiled step has no address")
+        for a in (arm, twin):
+            if (a.qpos.shape[0] < 6 or a.qvel.shape[0] < 6 or a.bias.shape[0] < 6 or a.ctrl.shape[0] < 6
+                    or a.xpos.shape[0] < 3 or a.xmat.shape[0] < 9 or self.torque_limit.shape[0] < 6):
+                raise ValueError("the arm's arrays are not those of a 6-joint arm")
+            if not (0 <= st_x <= a.st.shape[0] - 6 and 0 <= st_applied <= a.st.shape[0] - 3
+                    and 0 <= braking < a.counts.shape[0]):
+                raise ValueError("the arm's state offsets lie outside its arrays")
         self.step_fn = <arm_step_fn>step_address
         self.st_x = st_x
         self.st_applied = st_applied
         self.braking = braking
+
+    def run_chunk(self, *args):
+        """Not for the arm: its ticks run with :meth:`run_arm_chunk`."""
+        raise TypeError("ArmEngine runs its ticks with run_arm_chunk(k0, k1, rows)")
 
     def run_arm_chunk(self, i64 k0, i64 k1, rows):
         """Run ticks ``k0 .. k1 - 1``; one trace row per tick into ``rows``. Returns the
