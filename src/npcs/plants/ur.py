@@ -61,9 +61,6 @@ from .kernels import (
     arm_step,
     mj_functions,
 )
-
-if TYPE_CHECKING:
-    from ..rules import ArmArrays
 from .ur5_model import (
     TOOL_DOWN,
     VELOCITY_WINDUP_MPS,
@@ -73,6 +70,9 @@ from .ur5_model import (
     ur_mjcf,
     ur_model,
 )
+
+if TYPE_CHECKING:
+    from ..rules import ArmArrays
 
 __all__ = [
     "URArm",

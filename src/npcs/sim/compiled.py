@@ -151,8 +151,12 @@ def _simulate_arm(cfg: Config, trace: TraceRequest, progress: Callable[[int, int
         st_applied=ST_APPLIED,
         braking=BRAKING,
     )
-    # the arms' counters, read after the run, are the arrays the loop stepped
-    return _drive(
-        cfg, parts, engine, lambda k0, k1, rows: int(engine.run_arm_chunk(k0, k1, rows)), progress, wall0,
-        lambda: twin_counters(plant, ideal),
-    )  # fmt: skip
+    try:
+        # the arms' counters, read after the run, are the arrays the loop stepped
+        return _drive(
+            cfg, parts, engine, lambda k0, k1, rows: int(engine.run_arm_chunk(k0, k1, rows)), progress, wall0,
+            lambda: twin_counters(plant, ideal),
+        )  # fmt: skip
+    finally:
+        plant.close()
+        ideal.close()
