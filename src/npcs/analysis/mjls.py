@@ -62,9 +62,24 @@ class Moments:
         return float(np.trace(self.uu))
 
 
+def _blocks(rows: np.ndarray, cols: np.ndarray) -> list[tuple[slice, slice]]:
+    """Unit rows ``rows[i]`` taking column ``cols[i]``, as runs where both go up by one: the
+    (output rows, input columns) slice pairs of a block copy."""
+    out: list[tuple[slice, slice]] = []
+    start = 0
+    for i in range(1, rows.size + 1):
+        if i == rows.size or rows[i] != rows[i - 1] + 1 or cols[i] != cols[i - 1] + 1:
+            out.append(
+                (slice(int(rows[start]), int(rows[i - 1]) + 1), slice(int(cols[start]), int(cols[i - 1]) + 1))
+            )
+            start = i
+    return out
+
+
 class _Sandwich:
     """``M X M'`` for a matrix whose rows are mostly unit rows (the lifted step's identities and
-    shifts): those are copied by index, only the dense rows are multiplied."""
+    shifts): those are copied, in a few blocks (runs of consecutive rows taking consecutive
+    columns), and only the dense rows are multiplied."""
 
     def __init__(self, m: FloatArray) -> None:
         nz = m != 0.0
@@ -73,21 +88,23 @@ class _Sandwich:
         self.rows = m.shape[0]
         self.unit = np.nonzero(unit)[0]
         self.unit_col = np.argmax(nz[self.unit], axis=1) if self.unit.size else np.zeros(0, dtype=int)
+        self.blocks = _blocks(self.unit, self.unit_col)
         self.dense = np.nonzero(~unit & (count > 0))[0]
         self.dense_rows = np.ascontiguousarray(m[self.dense])
-        self._uu = np.ix_(self.unit, self.unit)
-        self._cc = np.ix_(self.unit_col, self.unit_col)
-        self._du = np.ix_(self.dense, self.unit)
-        self._ud = np.ix_(self.unit, self.dense)
         self._dd = np.ix_(self.dense, self.dense)
 
     def apply(self, x: FloatArray) -> FloatArray:
         out = np.zeros((self.rows, self.rows))
-        out[self._uu] = x[self._cc]
+        for ra, ca in self.blocks:
+            for rb, cb in self.blocks:
+                out[ra, rb] = x[ca, cb]
         if self.dense.size:
+            d = self.dense
             dx = self.dense_rows @ x
-            out[self._du] = dx[:, self.unit_col]
-            out[self._ud] = x[self.unit_col] @ self.dense_rows.T
+            xd = x @ self.dense_rows.T
+            for rb, cb in self.blocks:
+                out[d, rb] = dx[:, cb]
+                out[rb, d] = xd[cb, :]
             out[self._dd] = dx @ self.dense_rows.T
         return out
 
