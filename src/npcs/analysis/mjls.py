@@ -86,9 +86,9 @@ class _Sandwich:
         count = nz.sum(axis=1)
         unit = (count == 1) & (np.abs(m).max(axis=1) == 1.0) & (m.max(axis=1) == 1.0)
         self.rows = m.shape[0]
-        self.unit = np.nonzero(unit)[0]
-        self.unit_col = np.argmax(nz[self.unit], axis=1) if self.unit.size else np.zeros(0, dtype=int)
-        self.blocks = _blocks(self.unit, self.unit_col)
+        rows = np.nonzero(unit)[0]
+        cols = np.argmax(nz[rows], axis=1) if rows.size else np.zeros(0, dtype=int)
+        self.blocks = _blocks(rows, cols)
         self.dense = np.nonzero(~unit & (count > 0))[0]
         self.dense_rows = np.ascontiguousarray(m[self.dense])
         self._dd = np.ix_(self.dense, self.dense)
