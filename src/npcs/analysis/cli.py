@@ -298,16 +298,19 @@ def _preload() -> None:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot
-        import pandas  # noqa: F401
         import pyarrow.parquet  # noqa: F401
 
 
 def _write_grid(rows: list[dict[str, Any]], keys: list[str], out: Path) -> None:
-    import pandas as pd
+    """``analysis.parquet`` (one row per point, a column per key any row has) and the maps.
+    Written with pyarrow alone: pandas would add 0.4 s of imports to every map."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
 
-    table = pd.DataFrame([_ready(r) for r in rows])
-    table.to_parquet(out / "analysis.parquet", index=False)
+    ready = [_ready(r) for r in rows]
+    columns = {k: [r.get(k) for r in ready] for k in dict.fromkeys(k for r in ready for k in r)}
+    pq.write_table(pa.table(columns), out / "analysis.parquet")
     if len(keys) <= 2:
         from .maps import draw_maps
 
-        draw_maps(table, keys, out)
+        draw_maps(columns, keys, out)

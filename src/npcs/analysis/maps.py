@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -11,9 +12,10 @@ import numpy as np
 __all__ = ["draw_maps"]
 
 
-def draw_maps(table: Any, keys: list[str], out: Path) -> None:
+def draw_maps(table: Mapping[str, Sequence[Any]], keys: list[str], out: Path) -> None:
     """``stability_map.png`` (mean-square stable or not, and the spectral radius) and
-    ``cost_map.png`` (log10 of the expected RSS) over the grid's keys."""
+    ``cost_map.png`` (log10 of the expected RSS) over the grid's keys, from the table's
+    columns by name."""
     import matplotlib
 
     matplotlib.use("Agg")

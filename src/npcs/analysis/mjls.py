@@ -18,6 +18,7 @@ stable by design) is below one; ARPACK finds it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +63,17 @@ class Moments:
         return float(np.trace(self.uu))
 
 
+def _runs(idx: np.ndarray) -> list[tuple[slice, slice]]:
+    """Sorted indices ``idx`` as runs of consecutive ones: (their slice, their positions)."""
+    out: list[tuple[slice, slice]] = []
+    start = 0
+    for i in range(1, idx.size + 1):
+        if i == idx.size or idx[i] != idx[i - 1] + 1:
+            out.append((slice(int(idx[start]), int(idx[i - 1]) + 1), slice(start, i)))
+            start = i
+    return out
+
+
 def _blocks(rows: np.ndarray, cols: np.ndarray) -> list[tuple[slice, slice]]:
     """Unit rows ``rows[i]`` taking column ``cols[i]``, as runs where both go up by one: the
     (output rows, input columns) slice pairs of a block copy."""
@@ -79,7 +91,8 @@ def _blocks(rows: np.ndarray, cols: np.ndarray) -> list[tuple[slice, slice]]:
 class _Sandwich:
     """``M X M'`` for a matrix whose rows are mostly unit rows (the lifted step's identities and
     shifts): those are copied, in a few blocks (runs of consecutive rows taking consecutive
-    columns), and only the dense rows are multiplied."""
+    columns), and only the dense rows are multiplied (their runs of consecutive rows written
+    as blocks too)."""
 
     def __init__(self, m: FloatArray) -> None:
         nz = m != 0.0
@@ -89,23 +102,26 @@ class _Sandwich:
         rows = np.nonzero(unit)[0]
         cols = np.argmax(nz[rows], axis=1) if rows.size else np.zeros(0, dtype=int)
         self.blocks = _blocks(rows, cols)
-        self.dense = np.nonzero(~unit & (count > 0))[0]
-        self.dense_rows = np.ascontiguousarray(m[self.dense])
-        self._dd = np.ix_(self.dense, self.dense)
+        dense = np.nonzero(~unit & (count > 0))[0]
+        self.dense_count = dense.size
+        self.dense_runs = _runs(dense)
+        self.dense_rows = np.ascontiguousarray(m[dense])
 
     def apply(self, x: FloatArray) -> FloatArray:
         out = np.zeros((self.rows, self.rows))
         for ra, ca in self.blocks:
             for rb, cb in self.blocks:
                 out[ra, rb] = x[ca, cb]
-        if self.dense.size:
-            d = self.dense
+        if self.dense_count:
             dx = self.dense_rows @ x
             xd = x @ self.dense_rows.T
-            for rb, cb in self.blocks:
-                out[d, rb] = dx[:, cb]
-                out[rb, d] = xd[cb, :]
-            out[self._dd] = dx @ self.dense_rows.T
+            dxd = dx @ self.dense_rows.T
+            for ra, pa in self.dense_runs:
+                for rb, cb in self.blocks:
+                    out[ra, rb] = dx[pa, cb]
+                    out[rb, ra] = xd[cb, pa]
+                for rb, pb in self.dense_runs:
+                    out[ra, rb] = dxd[pa, pb]
         return out
 
 
@@ -285,7 +301,7 @@ def _certified_stable(solver: _Solver, keep: NDArray[np.intp]) -> bool:
         x = solver.solve(np.tile(np.eye(n).ravel(), nm), tol=CERTIFICATE_TOL)
     except ArithmeticError:
         return False
-    r = solver._matvec(x.ravel()).reshape(x.shape)  # (I - T) X
+    r = solver.image  # (I - T) X
     ix = np.ix_(keep, keep)
     for j in range(x.shape[0]):
         y = x[j][ix]
@@ -298,9 +314,27 @@ def _certified_stable(solver: _Solver, keep: NDArray[np.intp]) -> bool:
     return True
 
 
+class _LastAnswer:
+    """A linear map that answers an input equal to its last one from memory: scipy's GMRES
+    applies the preconditioner to the right-hand side twice, and the operator to its answer
+    once more than its own residual check needs. Each call returns an array of its own (GMRES
+    works in place on what it gets)."""
+
+    def __init__(self, f: Callable[[FloatArray], FloatArray]) -> None:
+        self.f = f
+        self.last_in: FloatArray | None = None
+        self.last_out = np.zeros(0)
+
+    def __call__(self, vec: FloatArray) -> FloatArray:
+        vec = np.asarray(vec).ravel()
+        if self.last_in is None or not np.array_equal(vec, self.last_in):
+            self.last_in, self.last_out = vec.copy(), self.f(vec)
+        return self.last_out.copy()
+
+
 class _Solver:
     """GMRES on ``(I - T) S = F`` (stacked by mode), preconditioned by the Stein solve of the
-    mean loop."""
+    mean loop. ``count`` is the number of applications of ``T`` made so far."""
 
     def __init__(
         self, loop: LiftedLoop, groups: list[_Groups], modes: NetworkModes, tol: float, maxiter: int
@@ -309,6 +343,7 @@ class _Solver:
         self.tol, self.maxiter = tol, maxiter
         self.count = 0
         self.residual = 0.0
+        self.image = np.zeros(0)  # (I - T) X for the last solve's X
         n, nm = loop.n, modes.n_modes
         pi = modes.stationary
         abar = sum(pi[i] * g.mean[:, :n] for i, g in enumerate(groups))
@@ -318,8 +353,11 @@ class _Solver:
         for _ in range(len(self.stein.powers) - 1):
             self.chain_powers.append(self.chain_powers[-1] @ self.chain_powers[-1])
         size = nm * n * n
-        self.op = scipy.sparse.linalg.LinearOperator((size, size), matvec=self._matvec, dtype=float)
-        self.pre = scipy.sparse.linalg.LinearOperator((size, size), matvec=self._precondition, dtype=float)
+        self.apply = _LastAnswer(self._matvec)
+        self.op = scipy.sparse.linalg.LinearOperator((size, size), matvec=self.apply, dtype=float)
+        self.pre = scipy.sparse.linalg.LinearOperator(
+            (size, size), matvec=_LastAnswer(self._precondition), dtype=float
+        )
 
     def _matvec(self, vec: FloatArray) -> FloatArray:
         self.count += 1
@@ -343,21 +381,28 @@ class _Solver:
         return np.asarray(y.ravel())
 
     def solve(self, f: FloatArray, tol: float | None = None) -> FloatArray:
+        """``S`` (modes x n x n, symmetric); ``image`` is then ``(I - T) S``."""
         n, nm = self.loop.n, self.modes.n_modes
         tol = self.tol if tol is None else tol
         scale = float(np.linalg.norm(f))
         if scale == 0.0:
+            self.image = np.zeros((nm, n, n))
             return np.zeros((nm, n, n))
         sol, info = scipy.sparse.linalg.gmres(
             self.op, f / scale, rtol=tol, atol=0.0, restart=60, maxiter=self.maxiter, M=self.pre
         )
-        resid = float(np.linalg.norm(self._matvec(sol) - f / scale))
-        self.count -= 1
+        image = self.apply(sol)  # GMRES's own last product, from memory
+        resid = float(np.linalg.norm(image - f / scale))
         self.residual = max(self.residual, resid)
         if info != 0 or not np.isfinite(resid) or resid > 1e3 * tol:
             raise ArithmeticError(f"the moment equations did not converge (residual {resid:.2g})")
-        ss = sol.reshape(nm, n, n) * scale
-        return np.asarray(0.5 * (ss + np.transpose(ss, (0, 2, 1))))
+        # T commutes with the transpose: the symmetric part's image is the image's
+        self.image = _symmetric(image.reshape(nm, n, n) * scale)
+        return _symmetric(sol.reshape(nm, n, n) * scale)
+
+
+def _symmetric(ss: FloatArray) -> FloatArray:
+    return np.asarray(0.5 * (ss + np.transpose(ss, (0, 2, 1))))
 
 
 def ms_spectral_radius(loop: LiftedLoop, modes: NetworkModes, *, tol: float = 1e-10) -> float:
