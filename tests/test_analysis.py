@@ -68,6 +68,35 @@ def test_predictor_with_exact_model_keeps_the_delay_free_poles() -> None:
         assert constant_rtt_radius(spec, d) == pytest.approx(free, abs=1e-9)
 
 
+def test_past_the_horizons_reach_the_boundary_is_the_simulators() -> None:
+    """Past the horizon's reach (a predicted arrival capped at 92 ticks) the controller's
+    timeline and the plant's register part, and the prediction's error feeds back: the whole
+    networked loop's radius decides, not that of the loop on V = R (which stays below 1 to
+    144 ticks). Within the reach the two are equal. The simulator agrees with the boundary:
+    200 s at one tick below it stay stable, at three ticks above it they are flagged."""
+    from npcs import simulate
+    from npcs.analysis.core import loop_spec
+
+    cfg = load_config(None, [*EXACT, *constant_rtt(31)])
+    spec = loop_spec(cfg)
+    for d in (31, 92, 110):
+        loop = LiftedLoop(spec, LiftedLoop.needed_length(spec, d, d))
+        a = loop.constant_rtt_matrix(d)[:, : loop.n]
+        keep = loop.networked_index
+        whole = float(np.max(np.abs(np.linalg.eigvals(a[np.ix_(keep, keep)]))))
+        on_v_eq_r = float(np.max(np.abs(np.linalg.eigvals(loop.networked_reduced(a)))))
+        assert constant_rtt_radius(spec, d) == pytest.approx(whole, abs=1e-12)
+        if spec.arrival_offset(d) == d:
+            assert on_v_eq_r == pytest.approx(whole, abs=1e-9)
+        else:
+            assert on_v_eq_r < whole - 1e-3
+    bound = boundary_rtt_ticks(spec)
+    assert bound == 120 and spec.arrival_offset(bound) < bound
+    for d, unstable in ((bound - 1, False), (bound + 3, True)):
+        run = simulate(load_config(None, [*EXACT, *constant_rtt(d), "sim.duration_s=200"]))
+        assert run.metrics.unstable is unstable, (d, run.metrics.unstable_reason)
+
+
 @pytest.mark.parametrize(
     "q,r,damping", [((1.0, 0.5), 0.1, 0.0), ((4.0, 0.1), 0.5, 0.0), ((1.0, 0.5), 0.1, -0.5)]
 )
@@ -269,7 +298,7 @@ def test_cli_grid_writes_table_and_maps(tmp_path, capsys: pytest.CaptureFixture[
 
 def test_grid_scans_each_controllers_boundary_once_and_jobs_agree(capsys: pytest.CaptureFixture[str]) -> None:
     """A grid over the controller has a boundary per controller (scanned once for each, beside
-    the points, and filled into their rows: 145 ticks with the predictor, 47 without), and
+    the points, and filled into their rows: 120 ticks with the predictor, 47 without), and
     two jobs give the rows one job gives."""
     args = ["analyze", *(f"--set={s}" for s in [*EXACT, *constant_rtt(31)]), "--json"]
     grid = ["--grid", "controller.use_predictor=true,false", "--grid", "loss=0,0.1"]
@@ -342,7 +371,7 @@ def test_interop_zero_delay_run_equals_python_control_and_round_trips() -> None:
 
 def test_the_report_shows_the_analysis_of_the_paper_loop_made_exact(tmp_path) -> None:
     """npcs reproduce's analysis section: the boundaries per controller mode (the exact 47
-    ticks without predictor, 145 with it), a stability map that agrees with the boundary
+    ticks without predictor, 120 with it), a stability map that agrees with the boundary
     where there is no loss, and nothing for a plant outside the analysis (the arm)."""
     from npcs.config import Config
     from npcs.report.analysis import analysis_section, paper_analysis
@@ -351,19 +380,19 @@ def test_the_report_shows_the_analysis_of_the_paper_loop_made_exact(tmp_path) ->
     res = paper_analysis(Config(), [], full=False)
     assert res is not None
     assert res.boundary == {
-        "with predictor": 145,
+        "with predictor": 120,
         "without predictor, paper's reading": 47,
         "without predictor, delayed LQR": 47,
     }
     for rtt, loss, stable, _rss in res.stability["without predictor, paper's reading"]:
         if loss == 0.0:
             assert stable == (rtt < 47 * T), rtt
-    assert all(p[2] for p in res.stability["with predictor"])  # every map RTT is below 145 ticks
+    assert all(p[2] for p in res.stability["with predictor"])  # every map RTT is below 120 ticks
     page = Page("t")
     analysis_section(page, res)
     page.write(tmp_path)
     text = (tmp_path / "report.md").read_text()
-    assert "47 ticks = 376 ms" in text and "145 ticks = 1160 ms" in text
+    assert "47 ticks = 376 ms" in text and "120 ticks = 960 ms" in text
     assert paper_analysis(load_config(None, ["controller.tracking=servo"]), [], full=False) is None
 
 

@@ -228,8 +228,17 @@ def constant_rtt_radius(spec: LoopSpec, rtt: int) -> float:
     """Spectral radius of the lifted closed loop (the ideal left out) when every packet makes
     the round trip in ``rtt`` ticks (cached: the boundary's scan computes the same ones)."""
     loop = LiftedLoop(spec, LiftedLoop.needed_length(spec, rtt, rtt))
-    red = loop.networked_reduced(loop.constant_rtt_matrix(rtt)[:, : loop.n])
-    return float(np.max(np.abs(np.linalg.eigvals(red))))
+    a = loop.constant_rtt_matrix(rtt)[:, : loop.n]
+    if spec.arrival_offset(rtt) == rtt:
+        # every packet arrives when predicted: the timeline V and the register R stay equal
+        # (V - R only shifts, to zero), so the loop on V = R has the whole loop's radius
+        m = loop.networked_reduced(a)
+    else:
+        # past the horizon's reach the controller predicts an arrival before the real one:
+        # V and R part, and the prediction's error feeds back
+        keep = loop.networked_index
+        m = a[np.ix_(keep, keep)]
+    return float(np.max(np.abs(np.linalg.eigvals(m))))
 
 
 _BOUNDARY_CACHE: dict[tuple[LoopSpec, int], int | None] = {}

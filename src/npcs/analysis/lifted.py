@@ -422,8 +422,9 @@ class LiftedLoop:
         return self.step_matrix(Branch(1.0, rtt, self.keep_for(rtt, pmf)))
 
     def networked_reduced(self, a: FloatArray) -> FloatArray:
-        """The constant-RTT closed loop without the ideal, on the subspace V = R it keeps
-        (every packet arrives when predicted, so the timeline is what the plant applies)."""
+        """The constant-RTT closed loop without the ideal, on the subspace V = R: invariant
+        only when every packet arrives when predicted (the RTT within the horizon's reach),
+        so that the timeline is what the plant applies."""
         lu, nx = self.L * self.nu, self.nx
         rows = np.r_[0:nx, self.ir : self.ir + lu]
         out = a[np.ix_(rows, rows)].copy()
