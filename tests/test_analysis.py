@@ -93,8 +93,15 @@ def test_past_the_horizons_reach_the_boundary_is_the_simulators() -> None:
     bound = boundary_rtt_ticks(spec)
     assert bound == 120 and spec.arrival_offset(bound) < bound
     for d, unstable in ((bound - 1, False), (bound + 3, True)):
-        run = simulate(load_config(None, [*EXACT, *constant_rtt(d), "sim.duration_s=200"]))
+        point = load_config(None, [*EXACT, *constant_rtt(d), "sim.duration_s=200"])
+        run = simulate(point)
         assert run.metrics.unstable is unstable, (d, run.metrics.unstable_reason)
+        # the mean-square analysis (one branch: every packet on time) says the same, and
+        # where stable its RSS is the simulated one (the prediction's error dominates it)
+        got = analyze(point, boundary=False)
+        assert got["ms_stable"] is not unstable
+        if not unstable:
+            assert 0.9 < run.metrics.rss / got["expected_rss"] < 1.1
 
 
 @pytest.mark.parametrize(
