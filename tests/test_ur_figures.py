@@ -83,3 +83,28 @@ def test_animation(arm_trace: dict[str, np.ndarray], tmp_path: Path) -> None:
     assert gif.n_frames == 3 and gif.size == (160, 120)
     with pytest.raises(ValueError, match="span"):
         animate_arm(arm_trace, tmp_path / "none.gif", start_s=100.0)
+
+
+@pytest.mark.parametrize("points", [401, 626, 1000])
+def test_a_rendered_path_has_at_most_max_segments(points: int) -> None:
+    """Each path is drawn as at most ``MAX_SEGMENTS`` capsules, its last point kept (626
+    points, one turn of the report's path, used to give 625: the render took twice as long)."""
+    try:
+        view = robot._MujocoView(160, 120)
+    except RuntimeError as err:
+        pytest.skip(f"no OpenGL context here: {err}")
+    try:
+        q = np.zeros(view.model.nq)
+        view.frame(q, [])
+        arm_geoms = view.scene.ngeom
+        t = np.linspace(0.0, 2.0 * np.pi, points)
+        pts = np.stack([0.3 + 0.1 * np.cos(t), 0.1 * np.sin(t), 0.3 + 0.0 * t], axis=1)
+        view.frame(q, [(pts, (0.1, 0.4, 0.85, 1.0))])
+        drawn = view.scene.ngeom - arm_geoms
+        assert robot.MAX_SEGMENTS // 2 <= drawn <= robot.MAX_SEGMENTS
+        # the path still ends at its last point: the last capsule's centre within a step of it
+        step = -(-points // robot.MAX_SEGMENTS)
+        spacing = float(np.linalg.norm(pts[1] - pts[0]))
+        assert np.linalg.norm(view.scene.geoms[arm_geoms + drawn - 1].pos - pts[-1]) <= step * spacing
+    finally:
+        view.close()

@@ -232,7 +232,7 @@ class _MujocoView:
             self.model, self.data, self.option, self.perturb, self.camera, mj.mjtCatBit.mjCAT_ALL, scene
         )
         for pts, rgba in lines:
-            step = max(1, len(pts) // MAX_SEGMENTS)
+            step = max(1, -(-len(pts) // MAX_SEGMENTS))  # rounded up: at most MAX_SEGMENTS
             pts = np.vstack([pts[::step], pts[-1:]])
             for a, b in itertools.pairwise(pts):
                 if scene.ngeom >= scene.maxgeom:
