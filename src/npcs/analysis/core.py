@@ -223,11 +223,19 @@ def _stationary(p: FloatArray) -> FloatArray:
     return np.asarray(pi / pi.sum())
 
 
+@functools.lru_cache(maxsize=16)
+def lifted_loop(spec: LoopSpec, length: int) -> LiftedLoop:
+    """The lifted loop of ``spec`` with registers of ``length`` ticks, shared by the points
+    that need the same (a grid's points of one RTT): its step's matrices by RTT estimate and
+    its mixing coefficients are built once. The loop only caches what it computes."""
+    return LiftedLoop(spec, length)
+
+
 @functools.lru_cache(maxsize=4096)
 def constant_rtt_radius(spec: LoopSpec, rtt: int) -> float:
     """Spectral radius of the lifted closed loop (the ideal left out) when every packet makes
     the round trip in ``rtt`` ticks (cached: the boundary's scan computes the same ones)."""
-    loop = LiftedLoop(spec, LiftedLoop.needed_length(spec, rtt, rtt))
+    loop = lifted_loop(spec, LiftedLoop.needed_length(spec, rtt, rtt))
     a = loop.constant_rtt_matrix(rtt)[:, : loop.n]
     if spec.arrival_offset(rtt) == rtt:
         # every packet arrives when predicted: the timeline V and the register R stay equal
@@ -293,7 +301,7 @@ def analyze(cfg: Config, *, boundary: bool = True) -> dict[str, Any]:
             f"round trips up to {rtt.max_rtt} ticks need {size} lifted states; the analysis "
             f"handles at most {MAX_LIFTED_STATES} (RTTs up to about {most} ticks for this plant)"
         )
-    loop = LiftedLoop(spec, length)
+    loop = lifted_loop(spec, length)
     modes = network_modes(loop, rtt, pt.feedback, pt.forward)
     typical = round(float(np.arange(rtt.rtt_pmf.size) @ rtt.rtt_pmf))
     radius = constant_rtt_radius(spec, typical)
