@@ -206,6 +206,7 @@ class LiftedLoop:
         self.rot = spec.rotation()
         self.tick_of = np.arange(L * nu) // nu
         self._packets: dict[int, tuple[FloatArray, int]] = {}
+        self._pre: dict[int | None, FloatArray] = {}
         self._mix_coef: dict[bytes, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = {}
         self._post = self._post_matrix()
         import scipy.sparse
@@ -296,6 +297,15 @@ class LiftedLoop:
         return 2 * self.nx + self.L * self.nu + self.ny + 2
 
     def pre(self, rtt_estimate: int | None) -> FloatArray:
+        """xi -> zeta for an answer computed with ``rtt_estimate`` (None: no answer); built
+        once per estimate (read-only: the same array is returned each time)."""
+        got = self._pre.get(rtt_estimate)
+        if got is None:
+            got = self._pre[rtt_estimate] = self._pre_matrix(rtt_estimate)
+            got.flags.writeable = False
+        return got
+
+    def _pre_matrix(self, rtt_estimate: int | None) -> FloatArray:
         L, k, nx, nu = self.L, self.kdim, self.nx, self.nu
         lu = L * nu
         out = np.zeros((k + 2 * lu, self.nb))

@@ -18,6 +18,7 @@ stable by design) is below one; ARPACK finds it.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -125,6 +126,18 @@ class _Sandwich:
         return out
 
 
+@functools.lru_cache(maxsize=64)
+def _pre_sandwich(loop: LiftedLoop, rtt_estimate: int | None) -> _Sandwich:
+    """The sandwich of a loop's step before the answer, on z (shared by the points that
+    share the loop, as its matrices are)."""
+    return _Sandwich(loop.pre(rtt_estimate)[:, : loop.n])
+
+
+@functools.lru_cache(maxsize=16)
+def _post_sandwich(loop: LiftedLoop) -> _Sandwich:
+    return _Sandwich(loop.post)
+
+
 class _Groups:
     """A mode's branches grouped by RTT estimate (branches with the same estimate share the
     answer and differ only in when it arrives: their ``keep`` vectors average)."""
@@ -138,9 +151,8 @@ class _Groups:
             acc[b.rtt_estimate] = (p0 + b.probability, k0 + b.probability * b.keep)
         self.items = [(est, p, keep / p, loop.pre(est)) for est, (p, keep) in acc.items()]
         self.loop = loop
-        post = loop.post
-        self.pre_z = [_Sandwich(pre[:, : loop.n]) for _, _, _, pre in self.items]
-        self.post = _Sandwich(post)
+        self.pre_z = [_pre_sandwich(loop, est) for est, _, _, _ in self.items]
+        self.post = _post_sandwich(loop)
         self.mean = sum(
             (p * loop.step_from(keep, pre) for _, p, keep, pre in self.items),
             np.zeros((loop.n, loop.nb)),
