@@ -207,6 +207,9 @@ class LiftedLoop:
         self.tick_of = np.arange(L * nu) // nu
         self._packets: dict[int, tuple[FloatArray, int]] = {}
         self._pre: dict[int | None, FloatArray] = {}
+        # what other modules derive from this loop, under their own keys: it lives as long
+        # as the loop (the points sharing a loop share it too)
+        self.derived: dict[object, object] = {}
         self._mix_coef: dict[bytes, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = {}
         self._post = self._post_matrix()
         import scipy.sparse

@@ -18,7 +18,6 @@ stable by design) is below one; ARPACK finds it.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -126,16 +125,13 @@ class _Sandwich:
         return out
 
 
-@functools.lru_cache(maxsize=64)
-def _pre_sandwich(loop: LiftedLoop, rtt_estimate: int | None) -> _Sandwich:
-    """The sandwich of a loop's step before the answer, on z (shared by the points that
-    share the loop, as its matrices are)."""
-    return _Sandwich(loop.pre(rtt_estimate)[:, : loop.n])
-
-
-@functools.lru_cache(maxsize=16)
-def _post_sandwich(loop: LiftedLoop) -> _Sandwich:
-    return _Sandwich(loop.post)
+def _sandwich_of(loop: LiftedLoop, key: object, m: FloatArray) -> _Sandwich:
+    """The sandwich of the loop's matrix ``m`` (named by ``key``), built once per loop: the
+    points that share a loop share its matrices, and so their sandwiches."""
+    got = loop.derived.get(("sandwich", key))
+    if not isinstance(got, _Sandwich):
+        got = loop.derived[("sandwich", key)] = _Sandwich(m)
+    return got
 
 
 class _Groups:
@@ -151,8 +147,8 @@ class _Groups:
             acc[b.rtt_estimate] = (p0 + b.probability, k0 + b.probability * b.keep)
         self.items = [(est, p, keep / p, loop.pre(est)) for est, (p, keep) in acc.items()]
         self.loop = loop
-        self.pre_z = [_pre_sandwich(loop, est) for est, _, _, _ in self.items]
-        self.post = _post_sandwich(loop)
+        self.pre_z = [_sandwich_of(loop, ("pre", est), pre[:, : loop.n]) for est, _, _, pre in self.items]
+        self.post = _sandwich_of(loop, "post", loop.post)
         self.mean = sum(
             (p * loop.step_from(keep, pre) for _, p, keep, pre in self.items),
             np.zeros((loop.n, loop.nb)),
