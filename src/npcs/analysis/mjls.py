@@ -63,17 +63,6 @@ class Moments:
         return float(np.trace(self.uu))
 
 
-def _runs(idx: np.ndarray) -> list[tuple[slice, slice]]:
-    """Sorted indices ``idx`` as runs of consecutive ones: (their slice, their positions)."""
-    out: list[tuple[slice, slice]] = []
-    start = 0
-    for i in range(1, idx.size + 1):
-        if i == idx.size or idx[i] != idx[i - 1] + 1:
-            out.append((slice(int(idx[start]), int(idx[i - 1]) + 1), slice(start, i)))
-            start = i
-    return out
-
-
 def _blocks(rows: np.ndarray, cols: np.ndarray) -> list[tuple[slice, slice]]:
     """Unit rows ``rows[i]`` taking column ``cols[i]``, as runs where both go up by one: the
     (output rows, input columns) slice pairs of a block copy."""
@@ -104,7 +93,8 @@ class _Sandwich:
         self.blocks = _blocks(rows, cols)
         dense = np.nonzero(~unit & (count > 0))[0]
         self.dense_count = dense.size
-        self.dense_runs = _runs(dense)
+        # the dense rows' runs: (output rows, their positions in dense_rows)
+        self.dense_runs = _blocks(dense, np.arange(dense.size))
         self.dense_rows = np.ascontiguousarray(m[dense])
 
     def apply(self, x: FloatArray) -> FloatArray:
