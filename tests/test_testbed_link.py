@@ -330,7 +330,12 @@ def test_summarise_joins_probes_with_the_emulator_records() -> None:
         for name in ("feedback", "forward")
     }
     cols = ["seq", "t_read", "wait_s", "serialisation_s", "delay_s", "t_release"]
-    rows = [[0, 0, 0.0, 0.0, 0.125, 0], [1, 0, 0.0, 0.0, 0.125, 0], [2, 0, 0.001, 0.0002, 0.125, 0]]
+    # the emulator's clock (t_read, t_release) is another than the probes': only its differences count
+    rows = [
+        [0, 50.0001, 0.0, 0.0, 0.125, 50.1252],
+        [1, 50.0100, 0.0, 0.0, 0.125, 50.1350],
+        [2, 50.0205, 0.001, 0.0002, 0.125, 50.1467],
+    ]
     emu = {
         "directions": {n: {"probe_records": {"columns": cols, "rows": rows}} for n in ("feedback", "forward")}
     }
@@ -341,7 +346,32 @@ def test_summarise_joins_probes_with_the_emulator_records() -> None:
     assert fb["added_s"]["mean"] == pytest.approx((0.0002 + 0.0001 + 0.0013) / 3)
     assert fb["unmodelled_s"]["max"] == pytest.approx(0.0002)
     assert fb["matched"] == 3
+    # the unmodelled part split: the emulator's hold less d + w + s, and the way to and from it
+    hold_error = [0.1251 - 0.125, 0.125 - 0.125, 0.1262 - 0.1262]
+    path = [0.1252 - 0.1251, 0.1251 - 0.125, 0.1263 - 0.1262]
+    assert fb["hold_error_s"]["mean"] == pytest.approx(np.mean(hold_error), abs=1e-12)
+    assert fb["path_s"]["mean"] == pytest.approx(np.mean(path), abs=1e-12)
+    assert fb["hold_error_s"]["mean"] + fb["path_s"]["mean"] == pytest.approx(fb["unmodelled_s"]["mean"])
     assert summarise(probes)["forward"].get("added_s") is None
+
+
+def test_host_steal_is_read_from_proc_stat(tmp_path: Path) -> None:
+    from npcs.realtime.clock import cpu_steal, steal_fraction
+
+    stat = tmp_path / "stat"
+    # user nice system idle iowait irq softirq steal guest guest_nice
+    stat.write_text("cpu  100 0 50 800 10 0 5 35 0 0\ncpu0 50 0 25 400 5 0 2 18 0 0\n")
+    before = cpu_steal(str(stat))
+    assert before == (35, 1000)
+    stat.write_text("cpu  150 0 70 1000 10 0 5 65 0 0\n")
+    after = cpu_steal(str(stat))
+    assert after == (65, 1300)
+    assert steal_fraction(before, after) == pytest.approx(30 / 300)
+    assert steal_fraction(after, after) is None and steal_fraction(None, after) is None
+    stat.write_text("intr 1 2 3\n")
+    assert cpu_steal(str(stat)) is None and cpu_steal(str(tmp_path / "missing")) is None
+    live = cpu_steal()
+    assert live is None or 0 <= live[0] <= live[1]
 
 
 # ----------------------------------------------------------------------------- the loop

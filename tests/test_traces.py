@@ -315,8 +315,10 @@ def test_pcap_import_of_a_realtime_run(
     for name, port in (("feedback", plant_side), ("forward", controller_side)):
         got[name] = _import("pcap", cap, tmp_path / f"{name}.csv", "--flow", port)
     fb, fw = got["feedback"], got["forward"]
-    # the relay's constant delays, plus what the relay adds (a loaded machine: within 2 ms at the median)
-    assert 0.030 <= fb["p50_s"] < 0.032 and 0.050 <= fw["p50_s"] < 0.052
+    # the relay's constant delays, plus what the relay adds, at the median: less than half a
+    # tick (4 ms), where a datagram paired with its neighbour would be a whole tick off (a CI
+    # run whose hypervisor took about a fifth of the CPU: 2.8 ms)
+    assert 0.030 <= fb["p50_s"] < 0.034 and 0.050 <= fw["p50_s"] < 0.054
     # the capture sees each datagram enter and leave the relay, a part of the way the nodes
     # measured end to end (after sendto returns, to recv): never early, and not longer than that
     # way by more than a sendto call (0.2 ms)

@@ -16,10 +16,37 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["now", "TickClock", "percentiles"]
+__all__ = ["now", "TickClock", "percentiles", "cpu_steal", "steal_fraction"]
 
 now: Callable[[], float] = time.monotonic
 """Seconds on CLOCK_MONOTONIC."""
+
+
+def cpu_steal(stat: str = "/proc/stat") -> tuple[int, int] | None:
+    """The CPU time this machine's hypervisor has taken so far (steal) and the CPU time of all
+    kinds, summed over CPUs, in clock ticks: the ``cpu`` line of ``/proc/stat``. None where the
+    file or the field is missing (not Linux, a sandbox)."""
+    try:
+        with open(stat, encoding="ascii") as f:
+            fields = f.readline().split()
+        if fields[:1] != ["cpu"] or len(fields) < 9:
+            return None
+        # user nice system idle iowait irq softirq steal (guest time is inside user already)
+        ticks = [int(v) for v in fields[1:9]]
+    except (OSError, ValueError):
+        return None
+    return ticks[7], sum(ticks)
+
+
+def steal_fraction(since: tuple[int, int] | None, until: tuple[int, int] | None = None) -> float | None:
+    """The share of CPU time the hypervisor took between two :func:`cpu_steal` readings (the
+    second taken now if not given): what a virtual machine's real-time figures lose to its
+    host, beside its own load. None where a reading is missing or no time passed."""
+    if until is None:
+        until = cpu_steal()
+    if since is None or until is None or until[1] <= since[1]:
+        return None
+    return (until[0] - since[0]) / (until[1] - since[1])
 
 
 class TickClock:

@@ -150,7 +150,10 @@ def summarise(
         bottleneck are known, and the result has ``added_s`` (one-way minus ``d``: everything
         the testbed adds to the configured delay) and ``unmodelled_s`` (one-way minus
         ``d + w + s``: what neither the delay function nor the queue explains, i.e. the
-        emulator's timing error plus the kernel's forwarding through five hops).
+        emulator's timing error plus the kernel's forwarding through five hops). That part
+        split in two, probe by probe: ``hold_error_s``, the emulator's hold on its own clock
+        (release minus read) less ``d + w + s``, and ``path_s``, the one-way delay less that
+        hold (the hosts' and the kernel's way to and from the emulator).
     skip_s : float
         Leave out probes sent in the first ``skip_s`` seconds (warm-up).
     """
@@ -181,15 +184,22 @@ def summarise(
                     cols.index("wait_s"),
                     cols.index("serialisation_s"),
                 )
-                added, unmodelled = [], []
+                i_read, i_release = cols.index("t_read"), cols.index("t_release")
+                added, unmodelled, hold_error, path = [], [], [], []
                 for s, ow in zip(seq[keep].tolist(), one_way.tolist(), strict=True):
                     r = by_seq.get(int(s))
                     if r is None:
                         continue
+                    modelled = r[i_delay] + r[i_wait] + r[i_ser]
+                    hold = r[i_release] - r[i_read]  # one clock (the emulator's): no offset
                     added.append(ow - r[i_delay])
-                    unmodelled.append(ow - r[i_delay] - r[i_wait] - r[i_ser])
+                    unmodelled.append(ow - modelled)
+                    hold_error.append(hold - modelled)
+                    path.append(ow - hold)
                 d["added_s"] = distribution(np.asarray(added))
                 d["unmodelled_s"] = distribution(np.asarray(unmodelled))
+                d["hold_error_s"] = distribution(np.asarray(hold_error))
+                d["path_s"] = distribution(np.asarray(path))
                 d["matched"] = len(added)
         out[name] = d
     return out

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ChannelConfig, Config, DelayConfig, NetworkConfig, build_config, config_to_dict
+from ..realtime.clock import cpu_steal, steal_fraction
 from ..result import RunResult
 from .cross import CrossTraffic
 from .emulator import DIRECTIONS
@@ -190,16 +191,20 @@ def run_testbed_result(
         if probe_rate_hz > 0:
             probe_proc = _start_probes(tb, cfg, probe_rate_hz, probe_out, workdir)
         nodes.go(epoch)
+        steal0 = cpu_steal()
         t0 = time.monotonic()
         nodes.wait(timeout_s=START_LEAD_S + cfg.sim.duration_s + 60.0, on_status=status)
         wall = time.monotonic() - t0
+        stolen = steal_fraction(steal0)
         nodes.stop()
         probes = _read_probes(probe_proc, probe_out)
         emu = tb.client().request({"cmd": "stats", "records": probes is not None}, timeout_s=10.0)
         cross.wait(timeout_s=2.0)
         cross.stop()
         result = nodes.result(wall_time_s=wall, extra={"testbed_name": tb.name})
-        result.metrics = result.metrics.with_extra(**testbed_metrics(cfg, emu, probes, cross))
+        result.metrics = result.metrics.with_extra(
+            **testbed_metrics(cfg, emu, probes, cross), host_steal_fraction=stolen
+        )
         if compare_offline:
             result.metrics = result.metrics.with_extra(**offline_comparison(cfg, result.metrics))
         return result
