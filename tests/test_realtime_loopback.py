@@ -25,6 +25,7 @@ from npcs.network.auth import ControllerGuard, PlantGuard, generate_key
 from npcs.network.channel import make_delay
 from npcs.network.wire import CONTROL, ControlPacket, StatePacket, peek
 from npcs.realtime import REALTIME_KEYS, LoopbackRun
+from npcs.realtime.clock import cpu_steal
 from npcs.result import read_trace, write_run
 from npcs.seeding import stream
 from npcs.sim.offline import simulate
@@ -67,6 +68,9 @@ def test_loopback_run_from_the_command_line_matches_offline(tmp_path):
     assert set(om) <= set(m)
     assert set(REALTIME_KEYS) <= set(m)
     assert m["authenticated"] is True and m["controller_exit"] == 0 and m["plant_exit"] == 0
+    # the host's steal over the run: a share, read from /proc/stat where there is one
+    stolen = m["host_steal_fraction"]
+    assert (stolen is None) == (cpu_steal() is None) and (stolen is None or 0.0 <= stolen < 1.0)
     # the whole run, every tick
     n = cfg.n_ticks
     assert m["sim_time_s"] == pytest.approx(cfg.sim.duration_s)

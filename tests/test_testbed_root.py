@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from npcs.config import config_to_dict, load_config
-from npcs.realtime.clock import cpu_steal, steal_fraction
+from npcs.realtime.clock import BUSY_HOST_STEAL, cpu_steal, steal_fraction
 from npcs.testbed.cross import CrossTraffic
 from npcs.testbed.linux import in_netns, netns_list
 from npcs.testbed.probe import run_probes, summarise
@@ -63,7 +63,7 @@ P99_TARGET = 5.0e-3
 # on time at the median (0.15-0.5 ms) and the way to and from it was the baseline's (within
 # 0.1 ms). On such a host the medians of those two parts are held (a wrong delay, a late
 # release, a detour still fail them) and the rest is reported, not asserted.
-QUIET_STEAL = 0.02
+QUIET_STEAL = BUSY_HOST_STEAL
 
 
 def _quiet(*probes: dict) -> bool:

@@ -199,6 +199,7 @@ class _LiveLine:
 
 def _print_realtime_summary(metrics: dict[str, Any]) -> None:
     from ..clikit import print_summary as _print_summary
+    from .clock import BUSY_HOST_STEAL
 
     _print_summary(metrics)  # a standalone plant counts what it sent and what it got
 
@@ -235,6 +236,12 @@ def _print_realtime_summary(metrics: dict[str, Any]) -> None:
     lines.append(line)
     if metrics.get("controller_exit") not in (None, 0):
         lines.append(f"controller exit status   {metrics.get('controller_exit')}")
+    stolen = metrics.get("host_steal_fraction")
+    if stolen is not None and stolen > BUSY_HOST_STEAL:
+        lines.append(
+            f"host                     its hypervisor took {stolen:.1%} of the CPU during the run: "
+            "the timings above include what it stalled"
+        )
     print("\n".join(lines))
 
 
@@ -273,7 +280,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..network.auth import new_session_id
-    from .clock import now
+    from .clock import cpu_steal, now, steal_fraction
     from .plant_node import PlantNode
     from .process import SupervisorLink, die_with_parent, install_stop_handlers
     from .report import assemble
@@ -317,12 +324,12 @@ def cmd_plant(args: argparse.Namespace) -> int:
             f"{'BRAKING' if s['braking'] else 'ok'} (trips {s['watchdog_trips']})  rejected {s['rejected']}"
         )
 
-    t0 = now()
+    t0, steal0 = now(), cpu_steal()
     try:
         record = node.run(epoch, stop=stop, link=link, on_status=on_status if live.enabled else None)
     finally:
         node.plant.close()  # a real robot brakes to rest and stops its control script
-    wall = now() - t0
+    wall, stolen = now() - t0, steal_fraction(steal0)
     live.clear()
     sock.close()
     if args.raw is not None:
@@ -331,7 +338,14 @@ def cmd_plant(args: argparse.Namespace) -> int:
         np.savez(tmp, **record.to_arrays())
         os.replace(tmp, args.raw / "plant.npz")
     if not args.supervised:
-        result = assemble(cfg, record, None, wall_time_s=wall, extra={"authenticated": key is not None})
+        result = assemble(
+            cfg,
+            record,
+            None,
+            wall_time_s=wall,
+            host_steal_fraction=stolen,
+            extra={"authenticated": key is not None},
+        )
         _emit(args, result)
     return 130 if stop.signal is not None and not args.supervised else 0
 

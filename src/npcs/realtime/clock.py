@@ -16,7 +16,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["now", "TickClock", "percentiles", "cpu_steal", "steal_fraction"]
+__all__ = ["now", "TickClock", "percentiles", "cpu_steal", "steal_fraction", "BUSY_HOST_STEAL"]
 
 now: Callable[[], float] = time.monotonic
 """Seconds on CLOCK_MONOTONIC."""
@@ -36,6 +36,12 @@ def cpu_steal(stat: str = "/proc/stat") -> tuple[int, int] | None:
     except (OSError, ValueError):
         return None
     return ticks[7], sum(ticks)
+
+
+BUSY_HOST_STEAL = 0.02
+"""Above this share of CPU time taken by the hypervisor, a run says that its host was busy: an
+oversubscribed host stalls the virtual CPUs for milliseconds at a time, which real-time figures
+(tick lateness, measured delays, the emulator's tails) include."""
 
 
 def steal_fraction(since: tuple[int, int] | None, until: tuple[int, int] | None = None) -> float | None:

@@ -32,7 +32,7 @@ from ..config import Config, config_to_toml
 from ..errors import UsageError
 from ..network.auth import KEY_ENV, generate_key, new_session_id
 from ..result import RunResult
-from .clock import now
+from .clock import cpu_steal, now, steal_fraction
 from .controller_node import ControllerLog
 from .plant_node import PlantRecord
 from .process import lower_priority, raise_priority, tighten_timer_slack, wait_or_kill
@@ -177,6 +177,7 @@ class LoopbackRun:
         self.ready_timeout_s = ready_timeout_s
         self.python = python
         self.epoch = float("nan")
+        self._steal0: tuple[int, int] | None = None
         self.plant: Child | None = None
         self.controller: Child | None = None
         self.relay: LoopbackRelay | None = None
@@ -274,6 +275,7 @@ class LoopbackRun:
             if self.on_start is not None:
                 self.on_start(self)
             t_start = now()
+            self._steal0 = cpu_steal()
             rt_relay = self._relay_priority()
             try:
                 self._loop(relay, plant, ctrl)
@@ -373,7 +375,14 @@ class LoopbackRun:
         }
         packets = {"forward": relay.forward.packets(), "feedback": relay.feedback.packets()}
         return assemble(
-            self.cfg, record, clog, relay=relay.stats(), relay_packets=packets, wall_time_s=wall, extra=extra
+            self.cfg,
+            record,
+            clog,
+            relay=relay.stats(),
+            relay_packets=packets,
+            wall_time_s=wall,
+            host_steal_fraction=steal_fraction(self._steal0),
+            extra=extra,
         )
 
     # ------------------------------------------------------------------ for tests and hooks

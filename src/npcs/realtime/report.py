@@ -44,6 +44,7 @@ REALTIME_KEYS = (
     "feedback_delay_mean_s",
     "feedback_delay_p99_s",
     "packets_rejected",
+    "host_steal_fraction",
 )
 """The keys ``npcs realtime`` adds to the metrics of ``npcs simulate``."""
 
@@ -65,6 +66,7 @@ def assemble(
     relay: dict[str, Any] | None = None,
     relay_packets: dict[str, FloatArray] | None = None,
     wall_time_s: float = math.nan,
+    host_steal_fraction: float | None = None,
     extra: dict[str, Any] | None = None,
 ) -> RunResult:
     """Merge the records of one run into a :class:`~npcs.sim.offline.RunResult`.
@@ -84,6 +86,9 @@ def assemble(
         with them the excess of each measured one-way delay over the delay the channel
         applied is reported (what real time adds: relay lateness, loopback, wake-ups).
     wall_time_s : float
+    host_steal_fraction : float, optional
+        The share of CPU time the machine's hypervisor took during the run
+        (:func:`~npcs.realtime.clock.steal_fraction`); None where unknown.
     extra : dict, optional
         More keys for the metrics (e.g. how the controller process ended).
     """
@@ -112,6 +117,7 @@ def assemble(
         more.update(_delay_excess(relay_packets, view))
     if relay is not None:
         more["relay"] = relay
+    more["host_steal_fraction"] = host_steal_fraction
     if extra:
         more.update(extra)
     return RunResult(cfg, metrics.with_extra(**more), trace)
