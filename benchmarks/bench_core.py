@@ -267,4 +267,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _host import host_steal_report
+
+    with host_steal_report():
+        main()

@@ -145,4 +145,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from _host import host_steal_report
+
+    with host_steal_report():
+        code = main()
+    sys.exit(code)

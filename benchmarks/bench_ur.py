@@ -80,7 +80,11 @@ def extract_revision(rev: str, into: Path) -> Path:
     if tar.returncode != 0:
         sys.exit(f"bench_ur: git archive {rev}: {tar.stderr.decode().strip().splitlines()[-1]}")
     with tarfile.open(fileobj=BytesIO(tar.stdout)) as t:
-        t.extractall(into, filter="data")
+        # the archive is this repository's own; the "data" filter where Python has it (3.11.4+)
+        if hasattr(tarfile, "data_filter"):
+            t.extractall(into, filter="data")
+        else:
+            t.extractall(into)
     spec = importlib.util.spec_from_file_location("npcs_rules_build", ROOT / "src/npcs/rules/build.py")
     assert spec is not None and spec.loader is not None
     rules_build = importlib.util.module_from_spec(spec)  # the rules' build helper: stdlib only
@@ -281,4 +285,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _host import host_steal_report
+
+    with host_steal_report():
+        main()
