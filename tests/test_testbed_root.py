@@ -58,11 +58,12 @@ P99_TARGET = 5.0e-3
 # A host quiet enough for the bounds on end-to-end timing and on tails: its hypervisor took at
 # most this share of CPU time during the probes. An oversubscribed host takes more (a CI run:
 # 19 % over the whole suite, 7.5 % with the VM idle): it stalls the virtual CPUs for
-# milliseconds at a time, which moved the delayed probes' median by 1.3-2.1 ms and their p99
-# by 5-15 ms against the baseline's, while the emulator's hold, timed on its own clock, stayed
-# on time at the median (0.15-0.5 ms) and the way to and from it was the baseline's (within
-# 0.1 ms). On such a host the medians of those two parts are held (a wrong delay, a late
-# release, a detour still fail them) and the rest is reported, not asserted.
+# milliseconds at a time, which moved the delayed probes' median by 0.6-2.2 ms and their p99
+# by up to 7 ms (15 ms under cross traffic) against the baseline's, while the emulator's
+# hold, timed on its own clock, stayed on time at the median (0.15-0.5 ms) and the way to and
+# from it was the baseline's (within 0.1 ms). On such a host the medians of those two parts
+# are held (a wrong delay, a late release, a detour still fail them) and the rest is
+# reported, not asserted.
 QUIET_STEAL = BUSY_HOST_STEAL
 
 
