@@ -240,6 +240,7 @@ HOST_PATH_LIMIT = 20e-3
 
 def test_added_delay_without_cross_traffic(testbed: Testbed) -> None:
     base, s = _paired_probe(testbed, 3.0, "added_s", "testbed.cross.load=0")
+    quiet = _quiet(base, s)
     for name in ("feedback", "forward"):
         d, b = s[name], base[name]
         assert d["lost"] == 0 and b["lost"] == 0
@@ -257,13 +258,13 @@ def test_added_delay_without_cross_traffic(testbed: Testbed) -> None:
         assert 0.0 <= d["hold_error_s"]["p50"] < MEAN_TARGET, d
         assert emu["lateness_s"]["p50"] < MEAN_TARGET, emu
         assert abs(d["path_s"]["p50"] - b["one_way_s"]["p50"]) < MEAN_TARGET, (d, b)
-        if _quiet(base, s):
+        if quiet:
             # end to end: what the emulator adds is the configured 125 ms, within the baseline's bound
             shift = d["one_way_s"]["p50"] - b["one_way_s"]["p50"]
             assert shift == pytest.approx(0.125, abs=MEAN_TARGET), (d, b)
             assert d["added_s"]["p99"] - b["added_s"]["p99"] < P99_TARGET, (d, b)
             assert emu["lateness_s"]["p99"] < P99_TARGET, emu
-    if not _quiet(base, s):
+    if not quiet:
         _not_checked_on_a_busy_host(base, s, what="the end-to-end median shift and the tails")
 
 

@@ -220,7 +220,13 @@ class NodePair:
                 n.stop(timeout_s=10.0)
         self.tb.forget([n.rec for n in self.nodes])
 
-    def result(self, *, wall_time_s: float, extra: dict[str, Any] | None = None) -> RunResult:
+    def result(
+        self,
+        *,
+        wall_time_s: float,
+        host_steal_fraction: float | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> RunResult:
         """The merged result, as ``npcs realtime`` makes it."""
         from ..realtime.controller_node import ControllerLog
         from ..realtime.plant_node import PlantRecord
@@ -238,4 +244,11 @@ class NodePair:
             "controller_exit": self.controller.exit_code,
             **(extra or {}),
         }
-        return assemble(self.cfg, record, clog, wall_time_s=wall_time_s, extra=info)
+        return assemble(
+            self.cfg,
+            record,
+            clog,
+            wall_time_s=wall_time_s,
+            host_steal_fraction=host_steal_fraction,
+            extra=info,
+        )

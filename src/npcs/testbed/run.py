@@ -201,9 +201,7 @@ def run_testbed_result(
         emu = tb.client().request({"cmd": "stats", "records": probes is not None}, timeout_s=10.0)
         cross.wait(timeout_s=2.0)
         cross.stop()
-        result = nodes.result(
-            wall_time_s=wall, extra={"testbed_name": tb.name, "host_steal_fraction": stolen}
-        )
+        result = nodes.result(wall_time_s=wall, host_steal_fraction=stolen, extra={"testbed_name": tb.name})
         result.metrics = result.metrics.with_extra(**testbed_metrics(cfg, emu, probes, cross))
         if compare_offline:
             result.metrics = result.metrics.with_extra(**offline_comparison(cfg, result.metrics))
